@@ -1,0 +1,64 @@
+"""The mapping side end to end: contributors -> (2D semantics) -> lift, view by view.
+
+The 2D semantics of a view (its label map and one embedding per mask) come from a callable,
+so the same loop serves SAM + CLIP, the weight-free fallback segmenter, and ground-truth
+instance masks (the synthetic scenes' oracle, which checks contributors and lifting alone).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from gsplat_patch import contributors
+from lang_splat_vdb.cameras import Cameras
+from lang_splat_vdb.gaussians import Gaussians
+from lang_splat_vdb.lift import EmbeddingAccumulator, LiftedEmbeddings
+
+ViewSemantics = Callable[[int], tuple[Tensor, Tensor]]
+"""view index -> (label_map [H, W] int, -1 for none; mask_embeddings [M, D])."""
+
+
+def map_embeddings(
+    gaussians: Gaussians,
+    cameras: Cameras,
+    semantics: ViewSemantics,
+    dim: int,
+    K: int = 8,
+    device: Optional[torch.device | str] = None,
+    progress: bool = True,
+) -> LiftedEmbeddings:
+    """Lift every view's mask embeddings onto the Gaussians.
+
+    Args:
+        gaussians: the scene (training or capture frame, the cameras' frame).
+        cameras: the views; label maps must have their size (height, width).
+        semantics: per view index, its label map and mask embeddings.
+        dim: D, the embedding dimension.
+        K: contributors kept per pixel. Pixels whose weight is spread over more than K
+            Gaussians drop the smallest weights (they change the mean little).
+        device: where contributors and sums run (default: the Gaussians' device).
+    Returns:
+        LiftedEmbeddings: embeddings [N, D], weight_sum [N], n_obs [N].
+    """
+    device = torch.device(device) if device is not None else gaussians.means.device
+    g = gaussians.to(device)
+    acc = EmbeddingAccumulator(g.n, dim, device)
+    for c in tqdm(range(cameras.n), desc="lift", unit="view", disable=not progress):
+        contrib = contributors(
+            g.means,
+            g.quats,
+            g.scales,
+            g.opacities,
+            cameras.viewmats[c : c + 1].to(device),
+            cameras.Ks[c : c + 1].to(device),
+            cameras.width,
+            cameras.height,
+            K=K,
+        )
+        label_map, mask_embeddings = semantics(c)
+        acc.add_view(contrib.ids[0], contrib.weights[0], label_map, mask_embeddings)
+    return acc.result()
