@@ -1,0 +1,384 @@
+"""Localize: objects from matched Gaussians, as a user of "where is the mug?" would check them."""
+
+import json
+
+import numpy as np
+import pytest
+
+from lang_splat_vdb.localize import (
+    LocalizedObject,
+    capture_to_training,
+    grid_components,
+    load_dataparser_transform,
+    localize,
+    neighbourhood_radius,
+    training_to_capture,
+)
+
+
+def blob(rng, n, centre, sigma):
+    return rng.normal(size=(n, 3)) * sigma + np.asarray(centre, dtype=np.float64)
+
+
+def uniform_box(rng, n, size):
+    return (rng.random((n, 3)) - 0.5) * np.asarray(size)
+
+
+def random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def query(xyz, rng, lo=0.27, hi=0.33):
+    """Scores and ids for matches, as the query stage hands them over."""
+    n = len(xyz)
+    return rng.uniform(lo, hi, n), rng.permutation(100_000)[:n]
+
+
+def test_two_separated_blobs_give_two_objects_at_the_truth():
+    rng = np.random.default_rng(0)
+    mug, bowl = (0.5, 0.2, 0.8), (1.3, -0.4, 0.8)  # metres, 1 m apart
+    xyz = np.concatenate([blob(rng, 800, mug, 0.03), blob(rng, 500, bowl, 0.04)])
+    scores, ids = query(xyz, rng)
+    objs = localize(xyz, scores, ids)
+    assert len(objs) == 2
+    # The bigger match is the stronger evidence and comes first.
+    assert objs[0].n_gaussians == 800 and objs[1].n_gaussians == 500
+    np.testing.assert_allclose(objs[0].centroid, mug, atol=0.005)  # 5 mm
+    np.testing.assert_allclose(objs[1].centroid, bowl, atol=0.005)
+    assert set(objs[0].member_ids.tolist()) == set(ids[:800].tolist())
+    assert set(objs[1].member_ids.tolist()) == set(ids[800:].tolist())
+    for o in objs:
+        assert np.all(o.aabb_min <= o.centroid) and np.all(o.centroid <= o.aabb_max)
+        np.testing.assert_allclose(o.extent, o.aabb_max - o.aabb_min)
+        assert o.mean_score == pytest.approx(np.mean(scores[np.isin(ids, o.member_ids)]))
+        assert o.max_score <= 0.33 and o.total_score == pytest.approx(o.mean_score * o.n_gaussians)
+
+
+@pytest.mark.parametrize("method", ["grid", "dbscan", "hdbscan"])
+def test_every_density_method_finds_the_two_blobs(method):
+    rng = np.random.default_rng(1)
+    xyz = np.concatenate([blob(rng, 400, (0, 0, 0), 0.05), blob(rng, 300, (1, 0, 0), 0.05)])
+    scores, ids = query(xyz, rng)
+    objs = localize(xyz, scores, ids, method=method)
+    assert len(objs) == 2
+    centres = sorted(o.centroid[0] for o in objs)
+    assert centres == pytest.approx([0.0, 1.0], abs=0.02)
+
+
+def test_a_far_speck_below_min_points_is_dropped():
+    rng = np.random.default_rng(2)
+    xyz = np.concatenate([blob(rng, 600, (0, 0, 0), 0.05), blob(rng, 4, (3, 3, 0), 0.002)])
+    scores, ids = query(xyz, rng)
+    objs = localize(xyz, scores, ids, min_points=10)
+    assert len(objs) == 1 and objs[0].n_gaussians == 600
+    np.testing.assert_allclose(objs[0].centroid, 0.0, atol=0.01)
+    # With the bar lowered the speck is an object of its own, and the smallest.
+    objs = localize(xyz, scores, ids, min_points=3)
+    assert [o.n_gaussians for o in objs] == [600, 4]
+    # min_extent drops it by size instead (it is ~1 cm across, the blob ~30 cm).
+    objs = localize(xyz, scores, ids, min_points=3, min_extent=0.05)
+    assert [o.n_gaussians for o in objs] == [600]
+
+
+def test_two_instances_of_the_same_kind_are_two_objects():
+    rng = np.random.default_rng(3)
+    # Two identical mugs (cylinder surfaces, 8 cm wide, 10 cm tall) 40 cm apart on a table.
+    theta = rng.random(1200) * 2 * np.pi
+    mug = np.stack([0.04 * np.cos(theta), 0.04 * np.sin(theta), rng.random(1200) * 0.10], axis=1)
+    left, right = mug[:600] + [0.0, 0.0, 0.75], mug[600:] + [0.4, 0.0, 0.75]
+    xyz = np.concatenate([left, right])
+    scores = np.r_[np.full(600, 0.30), np.full(600, 0.28)]  # the left one matches better
+    ids = np.arange(1200)
+    objs = localize(xyz, scores, ids)
+    assert len(objs) == 2
+    np.testing.assert_allclose(objs[0].centroid, [0.0, 0.0, 0.80], atol=0.01)
+    np.testing.assert_allclose(objs[1].centroid, [0.4, 0.0, 0.80], atol=0.01)
+    for o in objs:  # each is mug-sized: 8 x 8 x 10 cm, to 1 cm
+        np.testing.assert_allclose(o.extent, [0.08, 0.08, 0.10], atol=0.01)
+
+
+def test_kmeans_splits_touching_objects_into_the_count_asked_for():
+    rng = np.random.default_rng(4)
+    # Two blobs that touch: the density methods see one object.
+    xyz = np.concatenate([blob(rng, 500, (0, 0, 0), 0.1), blob(rng, 500, (0.35, 0, 0), 0.1)])
+    scores, ids = query(xyz, rng)
+    assert len(localize(xyz, scores, ids)) == 1
+    objs = localize(xyz, scores, ids, n_objects=2)
+    assert len(objs) == 2
+    assert sorted(o.centroid[0] for o in objs) == pytest.approx([0.0, 0.35], abs=0.03)
+
+
+def test_kmeans_chooses_the_count_by_silhouette_within_a_range():
+    rng = np.random.default_rng(5)
+    centres = [(0, 0, 0), (1, 0, 0), (0, 1, 0)]
+    xyz = np.concatenate([blob(rng, 300, c, 0.05) for c in centres])
+    scores, ids = query(xyz, rng)
+    objs = localize(xyz, scores, ids, method="kmeans", n_objects=(2, 6))
+    assert len(objs) == 3
+    assert sorted(o.n_gaussians for o in objs) == [300, 300, 300]
+
+
+def test_oriented_box_recovers_the_axes_of_a_rotated_elongated_object():
+    rng = np.random.default_rng(6)
+    size = np.array([1.0, 0.3, 0.1])  # a plank
+    rot = random_rotation(rng)
+    centre = np.array([2.0, -1.0, 0.5])
+    xyz = uniform_box(rng, 5000, size) @ rot.T + centre
+    scores, ids = query(xyz, rng)
+    (obj,) = localize(xyz, scores, ids, trim=0.0)
+    axes = obj.obb_axes
+    np.testing.assert_allclose(axes.T @ axes, np.eye(3), atol=1e-9)
+    assert np.linalg.det(axes) == pytest.approx(1.0)
+    for c in range(3):  # each box axis is the plank's axis, up to sign
+        assert abs(axes[:, c] @ rot[:, c]) > 0.999
+    np.testing.assert_allclose(2 * obj.obb_half_extents, size, rtol=0.02)
+    np.testing.assert_allclose(obj.obb_center, centre, atol=0.01)
+    # Every point lies in the oriented box; the axis-aligned box of a tilted plank is larger.
+    local = (xyz - obj.obb_center) @ axes
+    assert np.all(np.abs(local) <= obj.obb_half_extents + 1e-9)
+    assert np.prod(obj.extent) > 2 * np.prod(size)
+
+
+def test_trimmed_boxes_ignore_a_few_floaters():
+    rng = np.random.default_rng(7)
+    xyz = np.concatenate([uniform_box(rng, 3000, (0.5, 0.5, 0.5)), [[0.0, 0.0, 0.6], [0.0, 0.0, 0.65]]])
+    scores, ids = query(xyz, rng)
+    (obj,) = localize(xyz, scores, ids, radius=0.3)  # one object, floaters included
+    assert obj.n_gaussians == 3002
+    assert obj.aabb_max[2] == pytest.approx(0.25, abs=0.01)
+    (raw,) = localize(xyz, scores, ids, radius=0.3, trim=0.0)
+    assert raw.aabb_max[2] == pytest.approx(0.65)
+
+
+def test_centroid_is_weighted_by_score_and_opacity():
+    rng = np.random.default_rng(8)
+    xyz = np.concatenate([blob(rng, 200, (0, 0, 0), 0.01), blob(rng, 200, (0.05, 0, 0), 0.01)])
+    scores = np.full(400, 0.3)
+    weights = np.r_[np.full(200, 0.9), np.full(200, 0.1)]  # the left half is nearly opaque
+    (obj,) = localize(xyz, scores, np.arange(400), weights)
+    expected = (weights[:, None] * xyz).sum(0) / weights.sum()
+    np.testing.assert_allclose(obj.centroid, expected, atol=1e-12)
+    assert obj.total_score == pytest.approx(float(scores @ weights))
+
+
+def test_grid_components_match_a_dense_labelling():
+    ndimage = pytest.importorskip("scipy.ndimage")
+    rng = np.random.default_rng(9)
+    xyz = rng.random((3000, 3)) * [3.0, 2.0, 1.0]  # ~5% of voxels occupied: many components
+    radius = 0.045
+    labels = grid_components(xyz, radius)
+    # Reference: label the dense occupancy grid with 26-connectivity.
+    cell = np.floor((xyz - xyz.min(0)) / radius).astype(int)
+    occupied = np.zeros(cell.max(0) + 1, dtype=bool)
+    occupied[tuple(cell.T)] = True
+    dense, n = ndimage.label(occupied, structure=np.ones((3, 3, 3)))
+    ref = dense[tuple(cell.T)]
+    assert labels.max() + 1 == n > 10
+    # Same partition: the label pairs map one to one.
+    pairs = np.unique(np.stack([labels, ref], 1), axis=0)
+    assert len(pairs) == n
+    # And points closer than the radius always share an object.
+    from scipy.spatial import cKDTree
+
+    i, j = cKDTree(xyz).query_pairs(radius * 0.999, output_type="ndarray").T
+    assert np.all(labels[i] == labels[j])
+
+
+def test_derived_radius_follows_the_scale_of_the_scene():
+    rng = np.random.default_rng(10)
+    xyz = np.concatenate([blob(rng, 500, (0, 0, 0), 0.05), blob(rng, 500, (1, 0, 0), 0.05)])
+    r = neighbourhood_radius(xyz)
+    assert neighbourhood_radius(xyz * 0.01) == pytest.approx(r * 0.01)
+    scores, ids = query(xyz, rng)
+    a = localize(xyz, scores, ids)
+    b = localize(xyz * 100.0, scores, ids)  # the same scene in centimetres
+    assert [o.n_gaussians for o in a] == [o.n_gaussians for o in b]
+    np.testing.assert_allclose(b[0].extent, 100 * a[0].extent, rtol=1e-9)
+
+
+def _nerfstudio_like_run(rng, n_cams=20):
+    """Capture-frame camera poses, and nerfstudio's own transform and scale for them."""
+    torch = pytest.importorskip("torch")
+    camera_utils = pytest.importorskip("nerfstudio.cameras.camera_utils")
+    rots = [random_rotation(rng) for _ in range(n_cams)]
+    poses = np.zeros((n_cams, 4, 4))
+    poses[:, :3, :3] = rots
+    poses[:, :3, 3] = rng.normal(size=(n_cams, 3)) * 2 + [5.0, -3.0, 1.5]
+    poses[:, 3, 3] = 1
+    # float32, as nerfstudio's dataparser holds poses.
+    oriented, transform = camera_utils.auto_orient_and_center_poses(
+        torch.from_numpy(poses).float(), method="up", center_method="poses"
+    )
+    scale = 1.0 / float(oriented[:, :3, 3].abs().max())  # as auto_scale_poses does
+    return poses, oriented.double().numpy(), transform.double().numpy(), scale
+
+
+def test_training_frame_maps_back_to_the_capture_frame_as_nerfstudio_does():
+    torch = pytest.importorskip("torch")
+    base = pytest.importorskip("nerfstudio.data.dataparsers.base_dataparser")
+    rng = np.random.default_rng(11)
+    poses, oriented, transform, scale = _nerfstudio_like_run(rng)
+    # Camera centres in the training frame, as nerfstudio's dataparser makes them.
+    train_origins = oriented[:, :3, 3] * scale
+    # Both sides hold nerfstudio's float32 rounding: 1e-5 of ~7 m.
+    back = training_to_capture(train_origins, transform, scale)
+    np.testing.assert_allclose(back, poses[:, :3, 3], atol=1e-5)
+    # Arbitrary points: nerfstudio's own inverse (the exporter's save_world_frame path puts
+    # points in pose translations) agrees with ours, and forward then back is the identity.
+    pts = rng.normal(size=(50, 3))
+    as_poses = np.tile(np.eye(4)[:3], (50, 1, 1))
+    as_poses[:, :, 3] = pts
+    theirs = base.transform_poses_to_original_space(
+        torch.from_numpy(as_poses), torch.from_numpy(transform), scale
+    )[:, :3, 3].numpy()
+    np.testing.assert_allclose(training_to_capture(pts, transform, scale), theirs, atol=1e-9)
+    there = capture_to_training(pts, transform, scale)
+    np.testing.assert_allclose(training_to_capture(there, transform, scale), pts, atol=1e-9)
+
+
+def test_dataparser_transforms_json_as_nerfstudio_writes_it(tmp_path):
+    torch = pytest.importorskip("torch")
+    base = pytest.importorskip("nerfstudio.data.dataparsers.base_dataparser")
+    cameras = pytest.importorskip("nerfstudio.cameras.cameras")
+    rng = np.random.default_rng(12)
+    poses, oriented, transform, scale = _nerfstudio_like_run(rng)
+    outputs = base.DataparserOutputs(
+        image_filenames=[],
+        cameras=cameras.Cameras(torch.from_numpy(oriented).float(), fx=1.0, fy=1.0, cx=0.5, cy=0.5),
+        dataparser_transform=torch.from_numpy(transform).float(),
+        dataparser_scale=scale,
+    )
+    outputs.save_dataparser_transform(tmp_path / "dataparser_transforms.json")
+    t, s = load_dataparser_transform(tmp_path)  # the run folder is enough
+    np.testing.assert_allclose(t, transform, atol=1e-6)
+    assert s == pytest.approx(scale)
+
+
+def test_nerfstudios_dataparser_round_trip_with_an_applied_transform(tmp_path):
+    """A tiny dataset as ns-process-data writes it for COLMAP (with "applied_transform"), run
+    through nerfstudio's own dataparser: its training-frame camera centres map back to the
+    poses of transforms.json once the applied_transform is passed, and to COLMAP's frame
+    without it."""
+    pytest.importorskip("torch")
+    image = pytest.importorskip("PIL.Image")
+    ns = pytest.importorskip("nerfstudio.data.dataparsers.nerfstudio_dataparser")
+    rng = np.random.default_rng(16)
+    (tmp_path / "images").mkdir()
+    frames = []
+    for i in range(6):
+        image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "images" / f"{i}.png")
+        c2w = np.eye(4)
+        c2w[:3, :3] = random_rotation(rng)
+        c2w[:3, 3] = rng.normal(size=3) * 2 + [3.0, 1.0, 0.0]
+        frames.append({"file_path": f"images/{i}.png", "transform_matrix": c2w.tolist()})
+    applied = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0]])  # as colmap_utils writes it
+    meta = {"fl_x": 8, "fl_y": 8, "cx": 4, "cy": 4, "w": 8, "h": 8, "frames": frames,
+            "applied_transform": applied.tolist()}
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    config = ns.NerfstudioDataParserConfig(data=tmp_path, eval_mode="all", load_3D_points=False)
+    outputs = config.setup().get_dataparser_outputs("train")
+    outputs.save_dataparser_transform(tmp_path / "run" / "dataparser_transforms.json")
+    transform, scale = load_dataparser_transform(tmp_path / "run")
+
+    train_centres = outputs.cameras.camera_to_worlds[:, :3, 3].double().numpy()
+    file_centres = np.array([f["transform_matrix"] for f in frames])[:, :3, 3]
+    back = training_to_capture(train_centres, transform, scale, applied_transform=applied)
+    np.testing.assert_allclose(back, file_centres, atol=1e-5)  # nerfstudio works in float32
+    colmap = training_to_capture(train_centres, transform, scale)
+    np.testing.assert_allclose(colmap @ applied[:, :3].T, file_centres, atol=1e-5)
+    assert np.abs(colmap - file_centres).max() > 1.0  # the two frames really differ
+    there = capture_to_training(file_centres, transform, scale, applied_transform=applied)
+    np.testing.assert_allclose(there, train_centres, atol=1e-5)
+
+
+def test_boxes_are_computed_in_the_capture_frame_with_capture_units():
+    rng = np.random.default_rng(13)
+    transform = np.c_[random_rotation(rng), [0.3, -0.2, 0.1]]
+    scale = 0.25  # a scene 4 m across fits the unit box
+    size = np.array([0.4, 0.2, 0.1])
+    capture = uniform_box(rng, 5000, size) + [1.0, 2.0, 0.5]
+    train = capture_to_training(capture, transform, scale)
+    scores, ids = query(capture, rng)
+    (obj,) = localize(training_to_capture(train, transform, scale), scores, ids, trim=0.0)
+    # The capture-frame AABB is the object's, in metres; the training-frame AABB is not.
+    np.testing.assert_allclose(obj.extent, size, rtol=0.02)
+    # PCA axes of a sample tilt by a degree or so, which widens the oriented box a little.
+    np.testing.assert_allclose(np.sort(2 * obj.obb_half_extents), np.sort(size), rtol=0.05)
+    (in_train,) = localize(train, scores, ids, trim=0.0)
+    assert not np.allclose(in_train.extent, size * scale, rtol=0.1)  # rotated: not this box
+    # Same members, so the same oriented box, scaled by the dataparser's scale.
+    np.testing.assert_allclose(in_train.obb_half_extents, obj.obb_half_extents * scale, rtol=1e-6)
+
+
+def test_empty_matches_give_no_objects():
+    empty = np.zeros((0, 3))
+    assert localize(empty, np.zeros(0), np.zeros(0, dtype=np.int64)) == []
+    assert localize(empty, np.zeros(0), np.zeros(0, dtype=np.int64), n_objects=3) == []
+    assert localize(empty, [], []) == []
+
+
+def test_objects_serialise_to_json():
+    rng = np.random.default_rng(14)
+    xyz = blob(rng, 100, (0, 0, 0), 0.05)
+    scores, ids = query(xyz, rng)
+    (obj,) = localize(xyz, scores, ids)
+    assert isinstance(obj, LocalizedObject)
+    out = json.loads(json.dumps(obj.to_dict()))
+    assert out["n_gaussians"] == 100 and sorted(out["member_ids"]) == sorted(ids.tolist())
+    assert "member_ids" not in obj.to_dict(with_members=False)
+    assert (obj.width, obj.height, obj.depth) == tuple(obj.extent)
+
+
+def test_torch_tensors_are_accepted():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(15)
+    xyz = blob(rng, 100, (0, 0, 0), 0.05)
+    (obj,) = localize(torch.from_numpy(xyz).float(), torch.full((100,), 0.3), torch.arange(100))
+    assert obj.n_gaussians == 100
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(xyz=np.zeros((5, 2))), r"\[M, 3\].*\(5, 2\)"),
+        (dict(scores=np.zeros(4)), r"scores must be \[M\] = \[5\].*\(4,\)"),
+        (dict(ids=np.zeros((5, 1), dtype=int)), r"ids must be \[M\]"),
+        (dict(ids=np.zeros(5)), r"integer Gaussian ids.*float64"),
+        (dict(xyz=np.array([[0, 0, 0]] * 4 + [[np.nan, 0, 0]])), r"NaN or inf.*row 4"),
+        (dict(scores=np.array([0.3, np.inf, 0.3, 0.3, 0.3])), r"scores must be finite.*index 1"),
+        (dict(weights=np.array([1.0, 1.0, -0.5, 1.0, 1.0])), r"weights must be finite and >= 0.*-0.5"),
+        (dict(weights=np.ones(3)), r"weights must be \[M\] = \[5\]"),
+        (dict(method="optics"), r"method must be.*'optics'"),
+        (dict(method="kmeans"), r"k-means needs n_objects.*None"),
+        (dict(n_objects=(1, 4)), r"2 <= lo <= hi"),
+        (dict(method="grid", n_objects=2), r"n_objects=2 is for k-means"),
+        (dict(radius=0.0), r"radius must be a positive length"),
+        (dict(radius=float("nan")), r"radius must be a positive length"),
+        (dict(min_points=0), r"min_points must be an integer >= 1"),
+        (dict(trim=0.5), r"trim must be in \[0, 0.5\)"),
+        (dict(sort_by="size"), r"sort_by must be"),
+    ],
+)
+def test_bad_input_is_refused_with_a_clear_message(kwargs, message):
+    args = dict(xyz=np.random.default_rng(0).random((5, 3)), scores=np.full(5, 0.3), ids=np.arange(5))
+    args.update(kwargs)
+    xyz, scores, ids = args.pop("xyz"), args.pop("scores"), args.pop("ids")
+    with pytest.raises(ValueError, match=message):
+        localize(xyz, scores, ids, **args)
+
+
+def test_bad_dataparser_transforms_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="no dataparser transform.*ns-train"):
+        load_dataparser_transform(tmp_path)
+    bad = {"transform": np.eye(3).tolist(), "scale": 1.0}
+    (tmp_path / "dataparser_transforms.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match=r"\[3, 4\].*\(3, 3\)"):
+        load_dataparser_transform(tmp_path)
+    with pytest.raises(ValueError, match="scale must be > 0"):
+        training_to_capture(np.zeros((1, 3)), np.eye(4)[:3], 0.0)
+    with pytest.raises(ValueError, match="invertible"):
+        training_to_capture(np.zeros((1, 3)), np.zeros((3, 4)), 1.0)
