@@ -109,7 +109,9 @@ def main() -> None:
 
     def render(c):
         with torch.no_grad():
-            rasterization(means, quats, scales, opacities, colors, viewmats[c : c + 1], Ks[c : c + 1], w, h)
+            rasterization(
+                means, quats, scales, opacities, colors, viewmats[c : c + 1], Ks[c : c + 1], w, h, packed=False
+            )
 
     def hook(c):
         contributors(means, quats, scales, opacities, viewmats[c : c + 1], Ks[c : c + 1], w, h, K=args.k)
