@@ -1,0 +1,558 @@
+"""Benchmark of the vector store on synthetic lifted embeddings.
+
+Each Gaussian's embedding is a weighted mix of 1-5 "mask" embeddings (a few thousand masks,
+grouped into objects, with a CLIP-like common direction), plus noise; Gaussians come in
+patches that share a mixture, so near-duplicates abound as in real lifting. Text-like
+queries point at one object and their best match is ~0.37 cosine, as CLIP text/image pairs.
+
+Methods, each run in its own child process so that its peak RSS is its own:
+- numpy: exact float32 matmul over every Gaussian (the reference for recall).
+- plain: Qdrant Edge with its default HNSW over every Gaussian (the paper's set-up).
+- store: lang_splat_vdb.store with its default config (Qdrant Edge + IVF beside it).
+- qdrant_*: other Qdrant Edge engine settings (quantization with rescoring, exact scan).
+
+    python bench/bench_store.py --n 100000 --repeats 7 --methods \
+        numpy,store,plain,qdrant_int8,qdrant_binary,qdrant_binary_scan,store_wal_float32
+    # the 1M plain-HNSW baseline takes 8-20 minutes: run once, then merge it in
+    python bench/bench_store.py --n 1000000 --methods plain --threads 1 --repeats 5 \
+        --out bench/results/store_plain_1000000.json
+    python bench/bench_store.py --n 1000000 --methods numpy,store --repeats 5 \
+        --reuse bench/results/store_plain_1000000.json
+    python bench/bench_store.py --n 3000000 --methods numpy,store --repeats 3
+    python bench/bench_store.py --plot          # bench/results/store_scaling.png
+
+Timings on a shared 2-core machine are noisy: medians of repeated queries are reported,
+with the load average around each method and process CPU times (steadier than wall time).
+Generated data is cached in $LSVDB_BENCH_CACHE (default /tmp/lsvdb_bench_cache: 2 GB at 1M).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.linalg.norm(a, axis=-1, keepdims=True)
+
+
+def mixture_embeddings(n: int, dim: int = 512, n_masks: int = 2000, n_objects: int = 150,
+                       patch_size: int = 20, noise: float = 0.15, seed: int = 0,
+                       chunk: int = 65536):
+    """Synthetic lifted embeddings [n, dim] float32 (unit norm) and what made them.
+
+    Masks are CLIP-like: unit vectors sharing a common direction (pairwise cosine ~0.5),
+    each belonging to an object. A patch (a surface region seen by the same masks) mixes
+    1-5 masks, mostly of one object, with Dirichlet weights; each Gaussian takes its patch's
+    weights jittered by ~25% and adds isotropic noise (cosine to the clean mix ~0.99).
+    """
+    rng = np.random.default_rng(seed)
+    common = _unit(rng.standard_normal(dim))
+    obj = _unit(rng.standard_normal((n_objects, dim)))
+    mask_obj = rng.integers(0, n_objects, n_masks)
+    specific = _unit(0.6 * obj[mask_obj] + 0.8 * _unit(rng.standard_normal((n_masks, dim))))
+    masks = _unit(np.sqrt(0.5) * common + np.sqrt(0.5) * specific).astype(np.float32)
+    share = rng.lognormal(0.0, 1.0, n_objects)
+    share /= share.sum()
+    obj_masks = [np.flatnonzero(mask_obj == o) for o in range(n_objects)]
+    n_patch = max(1, n // patch_size)
+    patch_obj = rng.choice(n_objects, n_patch, p=share)
+    k = rng.integers(1, 6, n_patch)
+    patch_idx = np.zeros((n_patch, 5), np.int64)
+    patch_w = np.zeros((n_patch, 5), np.float32)
+    for p in range(n_patch):
+        om = obj_masks[patch_obj[p]]
+        for j in range(k[p]):
+            patch_idx[p, j] = rng.choice(om) if (len(om) and rng.random() < 0.85) else rng.integers(n_masks)
+        patch_w[p, : k[p]] = rng.dirichlet(np.ones(k[p]))
+    g_patch = rng.integers(0, n_patch, n)
+    X = np.empty((n, dim), np.float32)
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        gp = g_patch[s:e]
+        w = patch_w[gp] * np.exp(0.25 * rng.standard_normal((e - s, 5))).astype(np.float32)
+        w /= w.sum(1, keepdims=True)
+        v = _unit(np.einsum("nk,nkd->nd", w, masks[patch_idx[gp]]))
+        v += noise / np.sqrt(dim) * rng.standard_normal((e - s, dim)).astype(np.float32)
+        X[s:e] = _unit(v)
+    text = _unit(0.45 * common + 0.9 * _unit(rng.standard_normal(dim)))
+    meta = dict(obj=obj, text=text, share=share, gaussian_object=patch_obj[g_patch])
+    return X, meta
+
+
+def text_queries(meta: dict, n_queries: int = 20, seed: int = 1) -> np.ndarray:
+    """Text-like queries [n_queries, dim] float32, each aimed at one of the larger objects."""
+    rng = np.random.default_rng(seed)
+    dim = meta["obj"].shape[1]
+    big = np.argsort(-meta["share"])[: n_queries * 2]
+    objs = rng.choice(big, n_queries, replace=False)
+    q = 0.2 * meta["obj"][objs] + 0.55 * meta["text"] + 0.5 * _unit(rng.standard_normal((n_queries, dim)))
+    return _unit(q).astype(np.float32)
+
+
+def payload_arrays(n: int, seed: int = 2) -> dict:
+    rng = np.random.default_rng(seed)
+    return dict(
+        xyz=rng.uniform(-2, 2, (n, 3)).astype(np.float32),
+        rgb=rng.uniform(0, 1, (n, 3)).astype(np.float32),
+        weight_sum=rng.gamma(2.0, 1.0, n).astype(np.float32),
+        n_obs=rng.integers(1, 200, n).astype(np.int32),
+        level=rng.integers(0, 3, n).astype(np.int8),
+    )
+
+
+def cached_data(n: int, seed: int, cache: Path) -> dict:
+    """Embeddings, queries and payload, generated once per (n, seed) and memory-mapped."""
+    cache.mkdir(parents=True, exist_ok=True)
+    stem = cache / f"mix_n{n}_s{seed}"
+    if not (stem.with_suffix(".done")).exists():
+        X, meta = mixture_embeddings(n, seed=seed)
+        np.save(stem.with_suffix(".X.npy"), X)
+        np.savez(stem.with_suffix(".rest.npz"), Q=text_queries(meta, seed=seed + 1), **payload_arrays(n, seed + 2))
+        stem.with_suffix(".done").write_text("ok")
+        del X
+    rest = dict(np.load(stem.with_suffix(".rest.npz")))
+    rest["X"] = np.load(stem.with_suffix(".X.npy"), mmap_mode="r")
+    return rest
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def peak_rss_gb() -> float:
+    """This process's peak RSS (VmHWM). Not ru_maxrss: Linux carries that over from the
+    parent through fork and exec, so a child would report its parent's peak."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def rss_gb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
+
+def du_gb(path: Path) -> float:
+    total = 0
+    for dirpath, _, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.stat(os.path.join(dirpath, f)).st_blocks * 512
+            except FileNotFoundError:
+                pass
+    return total / 2**30
+
+
+CPU_TIMES: list[float] = []  # process CPU seconds of every timed call, for the *_cpu_* figures
+
+
+def timed(fn, repeats: int):
+    """Run fn repeats times after one warm-up; return (median seconds, all seconds, last result).
+
+    Also appends the median process CPU time to CPU_TIMES: on a machine shared with other
+    work, CPU time is a steadier measure of the cost than wall time."""
+    out = fn()
+    ts, cs = [], []
+    for _ in range(repeats):
+        c = time.process_time()
+        t = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
+    CPU_TIMES.append(float(np.median(cs)))
+    return float(np.median(ts)), ts, out
+
+
+def cpu_ms_since(mark: int) -> float:
+    """Median of the per-call CPU medians recorded since CPU_TIMES had `mark` entries, in ms."""
+    return 1e3 * float(np.median(CPU_TIMES[mark:]))
+
+
+def recall(found_ids, true_ids) -> float:
+    true_ids = np.asarray(true_ids)
+    if len(true_ids) == 0:
+        return 1.0
+    return float(np.isin(true_ids, np.asarray(found_ids)).mean())
+
+
+def exact_truth(X, Q, frac: float, ks=(10, 1000)):
+    """Per query: the threshold that returns `frac` of the points, and exact top-k ids."""
+    n = X.shape[0]
+    S = np.empty((n, Q.shape[0]), np.float32)
+    for s in range(0, n, 131072):
+        S[s : s + 131072] = X[s : s + 131072] @ Q.T
+    n_hit = max(1, int(round(frac * n)))
+    truth = []
+    for j in range(Q.shape[0]):
+        col = S[:, j]
+        order = np.argpartition(-col, max(ks + (n_hit,)))[: max(ks + (n_hit,)) + 1]
+        order = order[np.argsort(-col[order], kind="stable")]
+        thr = float(col[order[n_hit - 1]])
+        truth.append(dict(threshold=thr, hit_ids=np.flatnonzero(col >= thr),
+                          top={k: order[:k] for k in ks}))
+    return truth
+
+
+# ----------------------------------------------------------------------------- methods
+
+
+def run_numpy(data, truth, args):
+    X = np.ascontiguousarray(data["X"])
+    Q = data["Q"]
+    res = {}
+    lat = []
+    mark = len(CPU_TIMES)
+    for j, tr in enumerate(truth):
+        med, _, ids = timed(lambda: np.flatnonzero(X @ Q[j] >= tr["threshold"]), args.repeats)
+        lat.append(med)
+    res["threshold_p50_ms"] = 1e3 * float(np.median(lat))
+    res["threshold_cpu_p50_ms"] = cpu_ms_since(mark)  # both threads' time: ~2x the wall time when idle
+
+    def topk(q, k):
+        s = X @ q
+        i = np.argpartition(-s, k)[:k]
+        return i[np.argsort(-s[i])]
+
+    for k in (10, 1000):
+        res[f"top{k}_p50_ms"] = 1e3 * float(np.median([timed(lambda: topk(Q[j], k), args.repeats)[0] for j in range(len(truth))]))
+    res["peak_rss_gb"] = peak_rss_gb()
+    return res
+
+
+def _edge_config(qe, dim, kind):
+    """plain: Qdrant Edge's defaults (HNSW m=16, ef_construct=100). qdrant_int8 / qdrant_binary:
+    HNSW over int8 / 2-bit binary codes. qdrant_binary_scan: no graph, a scan of the binary
+    codes, rescored with the originals."""
+    vp = dict(size=dim, distance=qe.Distance.Cosine)
+    cfg = dict()
+    binary = qe.BinaryQuantizationConfig(always_ram=True, encoding=qe.BinaryQuantizationEncoding.TwoBits,
+                                         query_encoding=qe.BinaryQuantizationQueryEncoding.Scalar8Bits)
+    if kind == "qdrant_int8":
+        cfg["quantization_config"] = qe.ScalarQuantizationConfig(type=qe.ScalarType.Int8, quantile=0.99, always_ram=True)
+    elif kind == "qdrant_binary":
+        cfg["quantization_config"] = binary
+    elif kind == "qdrant_binary_scan":
+        cfg["quantization_config"] = binary
+        cfg["hnsw_config"] = qe.HnswIndexConfig(m=0, ef_construct=100, full_scan_threshold=10_000)
+    return qe.EdgeConfig(vectors=qe.EdgeVectorParams(**vp), **cfg)
+
+
+def run_qdrant_edge(data, truth, args, kind):
+    """Qdrant Edge alone over every Gaussian (HNSW, optionally quantized), as the paper does."""
+    import qdrant_edge as qe
+
+    X, Q, n = data["X"], data["Q"], data["X"].shape[0]
+    root = Path(tempfile.mkdtemp(prefix=f"bench_{kind}_", dir=args.workdir))
+    shard = qe.EdgeShard.create(str(root), _edge_config(qe, X.shape[1], kind))
+    res = {}
+    pay = {k: data[k].tolist() for k in ("xyz", "rgb", "weight_sum", "n_obs", "level")}
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    bs = 4096
+    for s in range(0, n, bs):
+        e = min(n, s + bs)
+        block = np.ascontiguousarray(X[s:e], dtype=np.float32)
+        pts = [qe.Point(i, memoryview(block[i - s]),
+                        {"xyz": pay["xyz"][i], "rgb": pay["rgb"][i], "weight_sum": pay["weight_sum"][i],
+                         "n_obs": pay["n_obs"][i], "level": pay["level"][i]}) for i in range(s, e)]
+        shard.update(qe.UpdateOperation.upsert_points(pts))
+    shard.flush()
+    res["upsert_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    shard.optimize()
+    res["index_build_s"] = time.perf_counter() - t1
+    res["population_s"] = res["upsert_s"] + res["index_build_s"]
+    res["population_cpu_s"] = time.process_time() - c0
+    res["peak_rss_build_gb"] = peak_rss_gb()
+    res["disk_gb"] = du_gb(root)
+    info = shard.info()
+    res["indexed_vectors"] = info.indexed_vectors_count
+
+    def query(q, limit, thr=None, payload=False, params=None):
+        return shard.query(qe.QueryRequest(limit=limit, query=qe.Query.Nearest(q.tolist()), score_threshold=thr,
+                                           with_payload=payload, params=params))
+
+    params = None
+    if kind != "plain":
+        params = qe.SearchParams(quantization=qe.QuantizationSearchParams(rescore=True, oversampling=args.oversampling))
+    lat, rec, got = [], [], []
+    n_hit = len(truth[0]["hit_ids"])
+    mark = len(CPU_TIMES)
+    for j, tr in enumerate(truth):
+        med, _, out = timed(lambda: query(Q[j], 2 * n_hit, tr["threshold"], params=params), args.repeats)
+        lat.append(med)
+        rec.append(recall([p.id for p in out], tr["hit_ids"]))
+        got.append(len(out))
+    res["threshold_cpu_p50_ms"] = cpu_ms_since(mark)
+    res["threshold_limit"] = 2 * n_hit
+    res["threshold_p50_ms"] = 1e3 * float(np.median(lat))
+    res["threshold_recall_median"] = float(np.median(rec))
+    res["threshold_recall_min"] = float(np.min(rec))
+    res["threshold_returned_median"] = float(np.median(got))
+    for k in (10, 1000):
+        lat, rec = [], []
+        for j, tr in enumerate(truth):
+            med, _, out = timed(lambda: query(Q[j], k, params=params), args.repeats)
+            lat.append(med)
+            rec.append(recall([p.id for p in out], tr["top"][k]))
+        res[f"top{k}_p50_ms"] = 1e3 * float(np.median(lat))
+        res[f"top{k}_recall_median"] = float(np.median(rec))
+    lat = [timed(lambda: query(Q[j], 10000, payload=True, params=params), max(1, args.repeats // 2))[0] for j in range(min(5, len(truth)))]
+    res["top10000_payload_p50_ms"] = 1e3 * float(np.median(lat))
+    res["peak_rss_gb"] = peak_rss_gb()
+    shard.close()
+    shutil.rmtree(root, ignore_errors=True)
+    return res
+
+
+def run_store(data, truth, args, variant="default"):
+    """lang_splat_vdb.store with its default config (or a variant): populate here, then
+    answer the queries in a fresh process, as a viewer or service would, so that the
+    serving RSS is the store's alone (not the lifted arrays the population was given)."""
+    sys.path.insert(0, str(ROOT))
+    from lang_splat_vdb import store as st
+
+    X, n = data["X"], data["X"].shape[0]
+    root = Path(tempfile.mkdtemp(prefix="bench_store_", dir=args.workdir))
+    cfg = st.StoreConfig(path=root / "store", progress=args.progress, **_store_variant(variant))
+    prov = st.Provenance(checkpoint_sha256="bench", encoder_name="synthetic", encoder_dim=X.shape[1])
+    res = {"config": {k: str(v) for k, v in vars(cfg).items()}}
+    rss0 = rss_gb()
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    store = st.open_store(cfg, prov)
+    store.populate(X, xyz=data["xyz"], rgb=data["rgb"], weight_sum=data["weight_sum"], n_obs=data["n_obs"],
+                   level=data["level"])
+    res["population_s"] = time.perf_counter() - t0
+    res["population_cpu_s"] = time.process_time() - c0  # all threads of the process
+    res.update({f"population_{k}": v for k, v in store.last_population_timings.items()})
+    res["peak_rss_build_gb"] = peak_rss_gb()
+    res["rss_before_populate_gb"] = rss0  # the input arrays (memory-mapped, touched) and torch
+    res["peak_rss_build_minus_input_gb"] = res["peak_rss_build_gb"] - rss0
+    res["disk_gb"] = du_gb(root)
+    res["disk_breakdown_gb"] = {p.name: du_gb(p) for p in (root / "store").iterdir() if p.is_dir()}
+    res["ivf_meta"] = json.loads((root / "store" / "ivf" / "meta.json").read_text())
+    store.close()
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        frag = f.name
+    cmd = [sys.executable, __file__, "--child", "store_query", "--child-out", frag, "--store-dir", str(root / "store"),
+           "--variant", variant, "--n", str(args.n), "--seed", str(args.seed), "--repeats", str(args.repeats),
+           "--threads", str(args.threads), "--cache", args.cache, "--frac", str(args.frac)]
+    subprocess.run(cmd, check=True)
+    res.update(json.loads(Path(frag).read_text()))
+    os.unlink(frag)
+    shutil.rmtree(root, ignore_errors=True)
+    return res
+
+
+def run_store_query(data, truth, args):
+    sys.path.insert(0, str(ROOT))
+    from lang_splat_vdb import store as st
+
+    Q = data["Q"]
+    del data["X"]  # the serving process has no lifted arrays
+    cfg = st.StoreConfig(path=Path(args.store_dir), progress=False, **_store_variant(args.variant))
+    prov = st.Provenance(checkpoint_sha256="bench", encoder_name="synthetic", encoder_dim=Q.shape[1])
+    res = {"query_process_rss_start_gb": rss_gb()}
+    t0 = time.perf_counter()
+    store = st.open_store(cfg, prov, create=False)
+    store.search(Q[0], limit=1)  # loads the IVF
+    res["open_s"] = time.perf_counter() - t0
+    lat, rec, got = [], [], []
+    mark = len(CPU_TIMES)
+    for j, tr in enumerate(truth):
+        med, _, out = timed(lambda: store.search(Q[j], threshold=tr["threshold"])[0], args.repeats)
+        lat.append(med)
+        rec.append(recall(out.ids, tr["hit_ids"]))
+        got.append(len(out.ids))
+    res["threshold_cpu_p50_ms"] = cpu_ms_since(mark)
+    res["threshold_p50_ms"] = 1e3 * float(np.median(lat))
+    res["threshold_p90_ms"] = 1e3 * float(np.percentile(lat, 90))
+    res["threshold_recall_median"] = float(np.median(rec))
+    res["threshold_recall_min"] = float(np.min(rec))
+    res["threshold_returned_median"] = float(np.median(got))
+    med, _, outs = timed(lambda: store.search(Q, threshold=[tr["threshold"] for tr in truth]), max(1, args.repeats // 2))
+    res["threshold_batch_all_queries_ms"] = 1e3 * med
+    for k in (10, 1000):
+        lat, rec = [], []
+        for j, tr in enumerate(truth):
+            med, _, out = timed(lambda: store.search(Q[j], limit=k)[0], args.repeats)
+            lat.append(med)
+            rec.append(recall(out.ids, tr["top"][k]))
+        res[f"top{k}_p50_ms"] = 1e3 * float(np.median(lat))
+        res[f"top{k}_recall_median"] = float(np.median(rec))
+    lat = [timed(lambda: store.search(Q[j], limit=10000, with_payload=True), max(1, args.repeats // 2))[0]
+           for j in range(min(5, len(truth)))]
+    res["top10000_payload_p50_ms"] = 1e3 * float(np.median(lat))
+    lat = [timed(lambda: store.search(Q[j], threshold=tr["threshold"], filter=st.StoreFilter(level=1, min_n_obs=20)),
+                 args.repeats)[0] for j, tr in enumerate(truth)]
+    res["threshold_filtered_p50_ms"] = 1e3 * float(np.median(lat))
+    res["query_process_peak_rss_gb"] = peak_rss_gb()
+    store.close()
+    return res
+
+
+def _store_variant(variant: str) -> dict:
+    return {"default": {}, "wal_float32": {"wal": True, "datatype": "float32"}}[variant]
+
+
+METHODS = {
+    "numpy": run_numpy,
+    "plain": lambda d, t, a: run_qdrant_edge(d, t, a, "plain"),
+    "qdrant_int8": lambda d, t, a: run_qdrant_edge(d, t, a, "qdrant_int8"),
+    "qdrant_binary": lambda d, t, a: run_qdrant_edge(d, t, a, "qdrant_binary"),
+    "qdrant_binary_scan": lambda d, t, a: run_qdrant_edge(d, t, a, "qdrant_binary_scan"),
+    "store": run_store,
+    "store_wal_float32": lambda d, t, a: run_store(d, t, a, "wal_float32"),
+    "store_query": run_store_query,
+}
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def plot(results_dir: Path = RESULTS) -> Path:
+    """Threshold-query latency and population time against N, from store_<N>.json files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = []
+    for f in sorted(results_dir.glob("store_*.json")):
+        try:
+            rep = json.loads(f.read_text())
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rep.get("n"), int) and "plain" not in f.stem:
+            runs.append(rep)
+    runs.sort(key=lambda r: r["n"])
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    labels = {"numpy": "exact numpy float32", "plain": "Qdrant Edge HNSW (plain)", "store": "store (Qdrant Edge + IVF)",
+              "qdrant_int8": "HNSW + int8", "qdrant_binary": "HNSW + binary", "qdrant_binary_scan": "binary scan"}
+    for i, (m, label) in enumerate(labels.items()):
+        style = dict(color=f"C{i}", marker="o", label=label)
+        pts = [(r["n"], r["methods"][m]) for r in runs if m in r["methods"] and "threshold_p50_ms" in r["methods"][m]]
+        if pts:
+            ax1.plot([p[0] for p in pts], [p[1]["threshold_p50_ms"] for p in pts], **style)
+        pts = [(n, v) for n, v in pts if "population_s" in v]
+        if pts:
+            ax2.plot([p[0] for p in pts], [p[1]["population_s"] for p in pts], **style)
+    ax1.axhline(20, color="grey", ls=":", lw=1)
+    ax1.set(xscale="log", yscale="log", xlabel="Gaussians", ylabel="ms (p50)",
+            title="threshold query returning 1% (ids + scores)\n(HNSW: limit = 2x the hits)")
+    ax2.set(xscale="log", yscale="log", xlabel="Gaussians", ylabel="s", title="population (upsert + index)")
+    for ax in (ax1, ax2):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("lang-splat-vdb store, 512-d synthetic lifted embeddings, shared 2-core CPU", fontsize=10)
+    fig.tight_layout()
+    out = results_dir / "store_scaling.png"
+    fig.savefig(out, dpi=110)
+    return out
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def child(args):
+    import torch  # noqa: F401  (thread limits must be set before the first matmul)
+
+    torch.set_num_threads(args.threads)
+    data = cached_data(args.n, args.seed, Path(args.cache))
+    truth_file = Path(args.cache) / f"truth_n{args.n}_s{args.seed}_f{args.frac}.pkl"
+    if truth_file.exists():  # the query process must not touch the embeddings (its RSS)
+        truth = pickle.loads(truth_file.read_bytes())
+    else:
+        truth = exact_truth(np.asarray(data["X"]), data["Q"], args.frac)
+        truth_file.write_bytes(pickle.dumps(truth))
+    t = time.perf_counter()
+    out = METHODS[args.child](data, truth, args)
+    out["wall_s"] = time.perf_counter() - t
+    Path(args.child_out).write_text(json.dumps(out, indent=1))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", default="numpy,store,plain")
+    ap.add_argument("--frac", type=float, default=0.01, help="fraction of points a threshold query returns")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=2, help="torch/numpy threads in each child")
+    ap.add_argument("--oversampling", type=float, default=4.0)
+    ap.add_argument("--cache", default=os.environ.get("LSVDB_BENCH_CACHE", "/tmp/lsvdb_bench_cache"))
+    ap.add_argument("--workdir", default=None, help="where stores are built (default: system temp)")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--reuse", action="append", default=[], help="JSON of an earlier run whose methods are merged in")
+    ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--store-dir", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--variant", default="default", help=argparse.SUPPRESS)
+    ap.add_argument("--plot", action="store_true", help="only redraw bench/results/store_scaling.png")
+    args = ap.parse_args(argv)
+    if args.child:
+        return child(args)
+    if args.plot:
+        print(plot())
+        return
+
+    out_path = Path(args.out or RESULTS / f"store_{args.n}.json")
+    report = {"n": args.n, "dim": 512, "seed": args.seed, "frac": args.frac, "repeats": args.repeats,
+              "threads": args.threads, "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()},
+              "command": " ".join([os.path.relpath(sys.executable, ROOT)] + sys.argv), "methods": {}}
+    for path in args.reuse:
+        old = json.loads(Path(path).read_text())
+        if old["n"] != args.n or old["seed"] != args.seed:
+            raise SystemExit(f"--reuse {path}: it was run at n={old['n']} seed={old['seed']}, not n={args.n} seed={args.seed}")
+        for name, res in old["methods"].items():
+            res["reused_from"] = {"file": path, "command": old.get("command")}
+            report["methods"][name] = res
+    cached_data(args.n, args.seed, Path(args.cache))  # generate once, before the children
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads),
+               OPENBLAS_NUM_THREADS=str(args.threads))
+    for name in args.methods.split(","):
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            frag = f.name
+        cmd = [sys.executable, __file__, "--child", name, "--child-out", frag] + [
+            a for a in (argv if argv is not None else sys.argv[1:])]
+        print(f"[bench] {name} at n={args.n} ...", flush=True)
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, env=env)
+        if proc.returncode != 0:
+            report["methods"][name] = {"error": f"child exited {proc.returncode}"}
+        else:
+            report["methods"][name] = json.loads(Path(frag).read_text())
+        report["methods"][name]["load_avg_after"] = os.getloadavg()
+        print(f"[bench] {name}: {time.perf_counter() - t:.0f} s  {json.dumps(report['methods'][name])[:400]}", flush=True)
+        os.unlink(frag)
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_text(json.dumps(report, indent=1))
+    print(f"[bench] wrote {out_path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1489 @@
+"""Stage 6, store: the lifted embeddings in a Qdrant collection, and queries against it.
+
+One collection per scene: point id = Gaussian index; vector = the lifted embedding (cosine);
+payload = xyz (capture frame, scene units, 3 floats), rgb (3 integers 0..255), weight_sum,
+n_obs, level. Hits and retrieve() give rgb back as floats in 0..1. The
+collection records what it was built from (`Provenance`); opening it against another
+checkpoint or encoder is an error.
+
+Two implementations of one protocol (`VectorStore`), chosen by `StoreConfig.backend`:
+- "edge" (default): Qdrant Edge (`qdrant_edge`), the Qdrant engine in-process, in a folder
+  of the run's output directory. No server.
+- "remote": a Qdrant server or cluster by URL through qdrant-client (API key, timeouts,
+  retries, shard and replica counts). qdrant-client's local mode (url ":memory:" or a
+  `path` without url) runs the same client calls for tests; it is a brute-force scan and
+  only for small collections.
+
+How queries are answered (`StoreConfig.index`):
+- "ivf" (edge default): Qdrant holds every point (vectors and payload: the source of
+  truth) and builds no HNSW graph; beside it, in `<path>/ivf/`, an inverted-file index of
+  the same vectors, rebuilt from the collection whenever it is missing, damaged or stale.
+  Lifted embeddings are weighted means of a few thousand mask embeddings, so they fall
+  into tight clusters of near-duplicates: a two-level spherical k-means makes ~N/32
+  clusters; each keeps its mean (float32) and its members' residuals from the mean
+  (bfloat16, memory-mapped, in cluster order, largest residual first). A row is scored
+  only when q.mean + margin * |residual| reaches the threshold: residuals of near-duplicates
+  are short and nearly orthogonal to a text query. The margin is measured on the data when
+  the index is built (`calibrate_margin`). Scores are q.mean (float32) + q.residual
+  (bfloat16 inputs, float32 sums); those within rounding of the cut-off are recomputed
+  with float32 outputs. Top-k first scores the best clusters whole to get a provisional
+  k-th score, then runs the threshold search at it.
+  Plain HNSW over every Gaussian builds slowly and loses recall on this data
+  (near-duplicates, queries far from every point): bench/bench_store.py measures both.
+- "hnsw": Qdrant's own HNSW over every point (the paper's set-up), optionally quantized
+  with rescoring. The remote default.
+- "exact": Qdrant's exact scan over every point, optionally quantized with rescoring.
+
+Only one process may open an edge store at a time (Qdrant Edge locks its write-ahead log):
+the viewer, CLI and HTTP service must share one open store, not open it each.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import threading
+import time
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+FORMAT = "lang-splat-vdb-store/1"
+PAYLOAD_FIELDS = ("xyz", "rgb", "weight_sum", "n_obs", "level")
+_MANIFEST_KEY = "lang_splat_vdb"  # key of our record in a remote collection's metadata
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclass
+class StoreConfig:
+    """Where the embeddings live and how they are indexed and searched.
+
+    Every field has a default, so `StoreConfig(path=run_dir / "store")` is a complete
+    embedded store; tyro turns the fields into command-line flags.
+    """
+
+    backend: Literal["edge", "remote"] = "edge"
+    """edge: Qdrant Edge in-process, in `path`. remote: a Qdrant server/cluster at `url`."""
+    path: Path | None = None
+    """edge: the store folder (usually <run output dir>/store). remote without url: the
+    folder of qdrant-client's local mode (tests only)."""
+    url: str | None = None
+    """remote: http(s)://host:6333 of the server or cluster, or ":memory:" (local mode, tests)."""
+    api_key: str | None = None
+    collection: str = "gaussians"
+    """remote: collection name on the server."""
+    timeout_s: float = 10.0
+    """remote: per-request timeout; an unreachable server fails within about this."""
+    retries: int = 3
+    """remote: attempts for a request that failed in transport (exponential backoff)."""
+    shard_number: int | None = None
+    """remote: shards of a new collection (None: the server decides)."""
+    replication_factor: int | None = None
+    """remote: replicas of each shard of a new collection."""
+    write_consistency_factor: int | None = None
+
+    index: Literal["ivf", "hnsw", "exact", "auto"] = "auto"
+    """How queries are answered: see the module docstring. auto: ivf on edge, hnsw on remote."""
+    hnsw_m: int = 16
+    hnsw_ef_construct: int = 100
+    hnsw_ef: int | None = None
+    """HNSW search beam (None: Qdrant's default, at least the query limit)."""
+    hnsw_full_scan_threshold: int = 10_000
+    """KB of vectors below which Qdrant scans a segment instead of using its graph."""
+    quantization: Literal["none", "int8", "product", "binary"] = "none"
+    """Qdrant's quantization of the stored vectors (searched first, rescored with originals)."""
+    product_compression: Literal["x4", "x8", "x16", "x32", "x64"] = "x16"
+    binary_encoding: Literal["one_bit", "one_and_half_bits", "two_bits"] = "two_bits"
+    rescore: bool = True
+    oversampling: float = 2.0
+    on_disk: bool | None = None
+    """Original vectors on disk (memory-mapped, read on demand) instead of cached in RAM.
+    None: on disk for index="ivf" (queries never read them: the IVF has its own copy),
+    in RAM otherwise."""
+    datatype: Literal["float32", "float16"] = "float16"
+    """Element type of the vectors Qdrant stores. float16 halves disk and memory; its
+    rounding (2^-11 relative) moves a cosine by ~1e-5, far below CLIP's own noise."""
+    wal: bool = False
+    """Qdrant's write-ahead log. Population does not need it: each batch is flushed before
+    it is recorded as stored, so a kill loses nothing recorded either way; the log would
+    write every vector twice and hold a copy in memory until flushed."""
+    batch_size: int = 4096
+    progress: bool = True
+    """Show a tqdm progress bar while populating."""
+    ivf_leaf_size: int = 32
+    """Mean number of Gaussians per IVF cluster."""
+    ivf_margin: float | None = None
+    """A Gaussian is scored when its cluster's mean score + ivf_margin * its distance from
+    that mean reaches the threshold. Larger: higher recall, more Gaussians scored. None:
+    the margin measured on the data when the index was built (see calibrate_margin)."""
+    ivf_recall: float = 0.98
+    """Recall that the built-in margin is calibrated for, on probe queries (the bench's text
+    queries then reach >= 0.99: the probes are harder)."""
+    seed: int = 0
+
+    def setup(self, provenance: "Provenance") -> "VectorStore":
+        """Open (creating if needed) the store this config describes."""
+        return open_store(self, provenance)
+
+    def resolved_index(self) -> str:
+        if self.index != "auto":
+            return self.index
+        return "ivf" if self.backend == "edge" else "hnsw"
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """What a collection was built from; a store opened with a different one is refused."""
+
+    checkpoint_sha256: str
+    """Hash of the scene checkpoint (e.g. sha256 of the .ckpt file) the Gaussians come from."""
+    encoder_name: str
+    """Encoder that made the embeddings, e.g. "open_clip:ViT-B-16/laion2b_s34b_b88k"."""
+    encoder_dim: int
+    frame: str = "capture"
+    """Frame of the xyz payload: "capture" (the data's own frame, not nerfstudio's)."""
+
+
+@dataclass
+class StoreFilter:
+    """Conditions on the payload; None means no condition on that field."""
+
+    level: int | Sequence[int] | None = None
+    min_weight_sum: float | None = None
+    min_n_obs: int | None = None
+
+    def is_empty(self) -> bool:
+        return self.level is None and self.min_weight_sum is None and self.min_n_obs is None
+
+    def levels(self) -> list[int] | None:
+        if self.level is None:
+            return None
+        return [int(self.level)] if np.isscalar(self.level) else [int(v) for v in self.level]
+
+
+@dataclass
+class Hits:
+    """The answer to one query, best first.
+
+    ids [M] int64 Gaussian indices; scores [M] float32 cosine similarities; payload, when
+    asked for: xyz [M,3] float32, rgb [M,3] float32, weight_sum [M] float32, n_obs [M]
+    int32, level [M] int32.
+    """
+
+    ids: np.ndarray
+    scores: np.ndarray
+    payload: dict[str, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+class StoreError(ValueError):
+    """A store that cannot be used as asked; the message says why and what to do."""
+
+
+@runtime_checkable
+class VectorStore(Protocol):
+    """What the query side needs from a store. Both implementations pass tests/test_store.py."""
+
+    config: StoreConfig
+    provenance: Provenance
+
+    def populate(self, embeddings: np.ndarray, *, xyz: np.ndarray, rgb: np.ndarray,
+                 weight_sum: np.ndarray, n_obs: np.ndarray, level: np.ndarray | int = 0,
+                 overwrite: bool = False) -> None: ...
+
+    def search(self, queries: np.ndarray, *, threshold: float | Sequence[float] | None = None,
+               limit: int | Sequence[int] | None = None, filter: StoreFilter | None = None,
+               with_payload: bool = False) -> list[Hits]: ...
+
+    def retrieve(self, ids: Sequence[int] | np.ndarray, with_vectors: bool = False) -> dict[str, np.ndarray]: ...
+
+    def count(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
+def open_store(config: StoreConfig, provenance: Provenance, create: bool = True) -> VectorStore:
+    """Open the store that `config` describes; if it does not exist, create it empty, or
+    with create=False (the query side) raise.
+
+    Raises StoreError when it exists but was built from another checkpoint or encoder,
+    when its folder is damaged, or (remote) when the server cannot be reached.
+    """
+    if config.backend == "edge":
+        if not create and not (Path(config.path or "") / "manifest.json").exists():
+            raise StoreError(f"no store at {config.path}: populate one first (or check StoreConfig.path)")
+        return EdgeStore(config, provenance)
+    if config.backend == "remote":
+        return RemoteStore(config, provenance, create=create)
+    raise StoreError(f"StoreConfig.backend={config.backend!r}: use 'edge' (embedded Qdrant Edge) or 'remote' (a server by url)")
+
+
+# ----------------------------------------------------------------------------- shared helpers
+
+
+def _check_provenance(found: dict, wanted: Provenance, where: str) -> None:
+    want = dataclasses.asdict(wanted)
+    diffs = [f"{k}: store has {found.get(k)!r}, asked for {v!r}" for k, v in want.items() if found.get(k) != v]
+    if diffs:
+        raise StoreError(
+            f"the store at {where} was built from something else ({'; '.join(diffs)}). Its embeddings do not "
+            f"belong to this scene/encoder: use another store path or collection, or delete it to rebuild.")
+
+
+def _fingerprint(embeddings: np.ndarray, xyz: np.ndarray) -> str:
+    """Cheap identity of a population input: shape plus 64 rows spread over it."""
+    n = embeddings.shape[0]
+    rows = np.unique(np.linspace(0, n - 1, min(n, 64)).astype(np.int64))
+    h = hashlib.sha256(repr(embeddings.shape).encode())
+    h.update(np.ascontiguousarray(embeddings[rows], dtype=np.float32).tobytes())
+    h.update(np.ascontiguousarray(xyz[rows], dtype=np.float32).tobytes())
+    return h.hexdigest()[:32]
+
+
+def _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, dim: int):
+    emb = np.asarray(embeddings)
+    if emb.ndim != 2 or emb.shape[1] != dim:
+        raise StoreError(f"embeddings have shape {emb.shape}; this store holds {dim}-d vectors ([N, {dim}]). "
+                         f"Check the encoder, or use a store built for this encoder.")
+    n = emb.shape[0]
+    arrays = {"xyz": np.asarray(xyz, np.float32), "rgb": np.asarray(rgb, np.float32),
+              "weight_sum": np.asarray(weight_sum, np.float32), "n_obs": np.asarray(n_obs, np.int32)}
+    lv = np.asarray(level)
+    arrays["level"] = np.full(n, int(lv), np.int32) if lv.ndim == 0 else lv.astype(np.int32)
+    want = {"xyz": (n, 3), "rgb": (n, 3), "weight_sum": (n,), "n_obs": (n,), "level": (n,)}
+    for k, shape in want.items():
+        if arrays[k].shape != shape:
+            raise StoreError(f"{k} has shape {arrays[k].shape}, expected {shape} for {n} Gaussians")
+    for k in ("xyz", "rgb", "weight_sum"):
+        bad = ~np.isfinite(arrays[k]).reshape(n, -1).all(1)
+        if bad.any():
+            raise StoreError(f"{k} of Gaussian {int(np.flatnonzero(bad)[0])} is not finite ({int(bad.sum())} such Gaussians)")
+    # Colours are stored as 8-bit integers: as in PLY files, and the bindings convert an int
+    # several times faster than a float (a 1M-point population saves ~6 s).
+    arrays["rgb"] = np.clip(np.rint(arrays["rgb"] * 255.0), 0, 255).astype(np.uint8)
+    for s in range(0, n, 65536):  # all checked before anything is stored (~0.5 s at 1M x 512)
+        _clean_block(emb[s:s + 65536], s)
+    return emb, arrays
+
+
+def _clean_block(block: np.ndarray, start: int) -> np.ndarray:
+    """float32, finite, non-zero rows; raises on NaN/inf (Qdrant would store them silently)."""
+    block = np.ascontiguousarray(block, dtype=np.float32)
+    norms = np.einsum("nd,nd->n", block, block)  # NaN/inf anywhere in a row make its norm non-finite
+    bad = ~np.isfinite(norms)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise StoreError(f"embedding of Gaussian {start + i} contains NaN or inf ({int(bad.sum())} in rows "
+                         f"{start}..{start + len(block) - 1}); fix the lifting (a Gaussian with weight_sum 0?) before storing")
+    if (norms == 0).any():
+        i = int(np.flatnonzero(norms == 0)[0])
+        raise StoreError(f"embedding of Gaussian {start + i} is all zeros: cosine similarity is undefined for it; "
+                         f"drop never-observed Gaussians (n_obs 0) or give them an embedding")
+    return block
+
+
+def _as_queries(queries, dim: int) -> np.ndarray:
+    q = np.asarray(queries, dtype=np.float32)
+    if q.ndim == 1:
+        q = q[None]
+    if q.ndim != 2 or q.shape[1] != dim:
+        raise StoreError(f"queries have shape {np.shape(queries)}; expected [{dim}] or [Q, {dim}] (the encoder's dimension)")
+    if not np.isfinite(q).all():
+        raise StoreError("a query vector contains NaN or inf")
+    norms = np.linalg.norm(q, axis=1, keepdims=True)
+    if (norms == 0).any():
+        raise StoreError("a query vector is all zeros")
+    return q / norms
+
+
+def _per_query(value, n: int, name: str):
+    if value is None or np.isscalar(value):
+        return [value] * n
+    value = list(value)
+    if len(value) != n:
+        raise StoreError(f"{name} has {len(value)} entries for {n} queries")
+    return value
+
+
+def _write_json_atomic(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _progress_bar(total: int, initial: int, enabled: bool, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, disable=not enabled, unit="pt", unit_scale=True, desc=desc)
+
+
+def _payload_from_arrays(arrays: dict, rows) -> dict[str, np.ndarray]:
+    out = {k: np.asarray(arrays[k][rows]) for k in PAYLOAD_FIELDS}
+    out["rgb"] = out["rgb"].astype(np.float32) / 255.0
+    out["level"] = out["level"].astype(np.int32)
+    return out
+
+
+def _payload_dicts(arrays: dict, s: int, e: int) -> list[dict]:
+    # Lists of Python scalars: the bindings convert these fastest (see bench notes).
+    xyz = arrays["xyz"][s:e].tolist()
+    rgb = arrays["rgb"][s:e].tolist()
+    ws = arrays["weight_sum"][s:e].tolist()
+    no = arrays["n_obs"][s:e].tolist()
+    lv = arrays["level"][s:e].tolist()
+    return [{"xyz": xyz[i], "rgb": rgb[i], "weight_sum": ws[i], "n_obs": no[i], "level": lv[i]} for i in range(e - s)]
+
+
+def _hits_from_points(points, with_payload: bool) -> Hits:
+    ids = np.fromiter((int(p.id) for p in points), np.int64, len(points))
+    scores = np.fromiter((p.score for p in points), np.float32, len(points))
+    payload = None
+    if with_payload:
+        pl = [p.payload or {} for p in points]
+        payload = {
+            "xyz": np.asarray([d.get("xyz", [np.nan] * 3) for d in pl], np.float32).reshape(-1, 3),
+            "rgb": np.asarray([d.get("rgb", [np.nan] * 3) for d in pl], np.float32).reshape(-1, 3) / 255.0,
+            "weight_sum": np.asarray([d.get("weight_sum", np.nan) for d in pl], np.float32),
+            "n_obs": np.asarray([d.get("n_obs", -1) for d in pl], np.int32),
+            "level": np.asarray([d.get("level", -1) for d in pl], np.int32),
+        }
+    return Hits(ids, scores, payload)
+
+
+# ----------------------------------------------------------------------------- IVF index
+
+
+def _spherical_kmeans(X, k: int, iters: int, seed: int):
+    """Centroids [k, D] float32 (unit) of the rows of X [n, D] (unit, float32 torch)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    n = X.shape[0]
+    k = max(1, min(k, n))
+    C = X[torch.randperm(n, generator=g)[:k]].clone()
+    Xb = X.to(torch.bfloat16)
+    for _ in range(iters):
+        a = _nearest(Xb, C)
+        S = torch.zeros_like(C).index_add_(0, a, X)
+        cnt = torch.bincount(a, minlength=k)
+        C = S / S.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        empty = cnt == 0
+        if empty.any():  # re-seed empty clusters on random points
+            C[empty] = X[torch.randint(n, (int(empty.sum()),), generator=g)]
+    return C
+
+
+def _nearest(Xb, C):
+    """Index of the best centroid for each row; Xb bfloat16 [n, D], C [k, D]."""
+    import torch
+
+    # max(1) over float32 is ~2x faster than argmax(1) over bfloat16 on this CPU
+    return torch.max((Xb @ C.to(torch.bfloat16).T).float(), 1).indices
+
+
+def _assign(X, C, chunk: int = 32768):
+    import torch
+
+    return torch.cat([_nearest(X[s:s + chunk].to(torch.bfloat16), C) for s in range(0, X.shape[0], chunk)])
+
+
+def build_ivf(embeddings: np.ndarray, out_dir: Path, *, leaf_size: int = 32, seed: int = 0, recall: float = 0.98,
+              payload: dict[str, np.ndarray] | None = None, meta: dict | None = None) -> None:
+    """Write an IVF index of `embeddings` [N, D] (cosine) into out_dir, atomically.
+
+    Two-level spherical k-means: sqrt(N / leaf_size) coarse clusters, each split into
+    ~size / leaf_size fine ones, so each point meets ~2 sqrt(N / leaf_size) centroids
+    instead of N / leaf_size, and fine clusters of one coarse cluster sit together on disk.
+    Rows are in cluster order, and within a cluster by decreasing residual norm, so the rows
+    a query must score form a prefix of each cluster. Files: centroids.npy [K, D] float32
+    (member means, not unit), offsets.npy [K+1] (row range of each cluster), ids.npy [N]
+    (Gaussian index of each row), norms.npy [N] (residual norm of each row), residuals.npy
+    [N, D] (row minus its cluster mean, bfloat16 bits as uint16), the payload arrays in row
+    order, and meta.json (with the calibrated margin, see calibrate_margin), written last:
+    a folder without it is incomplete and is rebuilt.
+    """
+    import torch
+
+    n, d = embeddings.shape
+    tmp = out_dir.with_name(out_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    t0 = time.perf_counter()
+    g = torch.Generator().manual_seed(seed)
+    k1 = max(1, int(round(math.sqrt(n / leaf_size))))
+    sample = np.sort(torch.randperm(n, generator=g)[: min(n, max(64 * k1, 20_000))].numpy())
+    C1 = _spherical_kmeans(torch.from_numpy(_unit_rows(embeddings[sample])), k1, iters=10, seed=seed)
+    coarse = np.empty(n, np.int64)
+    inv_norm = np.empty(n, np.float32)
+    for s in range(0, n, 65536):
+        block = np.asarray(embeddings[s:s + 65536], dtype=np.float32)
+        inv_norm[s:s + 65536] = 1.0 / np.sqrt(np.maximum(np.einsum("nd,nd->n", block, block), 1e-24))
+        coarse[s:s + 65536] = _assign(torch.from_numpy(block * inv_norm[s:s + 65536, None]), C1).numpy()
+    groups = np.argsort(coarse, kind="stable")
+    bounds = np.searchsorted(coarse[groups], np.arange(k1 + 1))
+
+    res_mm = np.lib.format.open_memmap(tmp / "residuals.npy", mode="w+", dtype=np.uint16, shape=(n, d))
+    ids = np.empty(n, np.int64)
+    norms = np.empty(n, np.float32)
+    centroids, sizes, group_clusters = [], [], [0]
+    row = 0
+    for gi in range(k1):
+        members = groups[bounds[gi]:bounds[gi + 1]]  # ascending Gaussian ids
+        m = len(members)
+        if m == 0:
+            continue
+        Xg = torch.from_numpy(np.asarray(embeddings[members], dtype=np.float32) * inv_norm[members, None])
+        k2 = max(1, int(round(m / leaf_size)))
+        if k2 > 1:
+            sub = Xg[torch.randperm(m, generator=g)[: min(m, 24 * k2)]]
+            fine = _assign(Xg, _spherical_kmeans(sub, k2, iters=6, seed=seed + gi + 1))
+            fine = torch.unique(fine, return_inverse=True)[1]  # drop empty labels
+        else:
+            fine = torch.zeros(m, dtype=torch.int64)
+        kf = int(fine.max()) + 1
+        cnt = torch.bincount(fine, minlength=kf)
+        mu = torch.zeros(kf, d).index_add_(0, fine, Xg) / cnt[:, None]
+        r = Xg - mu[fine]
+        rn = r.norm(dim=1).numpy()
+        order = np.lexsort((-rn, fine.numpy()))  # by cluster, then decreasing residual norm
+        res_mm[row:row + m] = r[torch.from_numpy(order)].to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
+        if gi % 16 == 15:  # written pages count in this process's RSS until dropped
+            _drop_pages(res_mm)
+        ids[row:row + m] = members[order]
+        norms[row:row + m] = rn[order]
+        centroids.append(mu.numpy())
+        sizes.append(cnt.numpy())
+        group_clusters.append(group_clusters[-1] + kf)
+        row += m
+    assert row == n
+    res_mm.flush()
+    del res_mm
+    sizes = np.concatenate(sizes)
+    np.save(tmp / "centroids.npy", np.concatenate(centroids).astype(np.float32))
+    np.save(tmp / "offsets.npy", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+    np.save(tmp / "ids.npy", ids)
+    np.save(tmp / "norms.npy", norms)
+    np.save(tmp / "group_clusters.npy", np.asarray(group_clusters, np.int64))  # fine clusters of each coarse one
+    if payload is not None:
+        for k in PAYLOAD_FIELDS:
+            np.save(tmp / f"{k}.npy", np.asarray(payload[k])[ids])
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    margin = calibrate_margin(embeddings, ids, norms, np.concatenate(centroids).astype(np.float32), offsets,
+                              recall=recall, seed=seed)
+    info = dict(meta or {}, n=int(n), dim=int(d), clusters=int(len(sizes)), coarse=k1, leaf_size=leaf_size,
+                margin=margin, calibrated_for_recall=recall, build_s=time.perf_counter() - t0,
+                has_payload=payload is not None)
+    _write_json_atomic(tmp / "meta.json", info)
+    shutil.rmtree(out_dir, ignore_errors=True)
+    os.replace(tmp, out_dir)
+
+
+def _drop_pages(mm: np.memmap) -> None:
+    """Write a memory map's dirty pages out and drop them from this process's RSS (the
+    kernel keeps them in its page cache); a no-op where madvise is missing."""
+    import mmap as _mmap
+
+    raw = getattr(mm, "_mmap", None)
+    if raw is None or not hasattr(_mmap, "MADV_DONTNEED"):
+        return
+    raw.flush()
+    raw.madvise(_mmap.MADV_DONTNEED)
+
+
+def _bf16_err(x: np.ndarray) -> np.ndarray:
+    """Bound on the rounding of a bfloat16 result x (8-bit mantissa: half an ulp is 2^-9 |x|)."""
+    return np.abs(x) * 2.0**-8 + 1e-6
+
+
+def calibrate_margin(embeddings: np.ndarray, ids: np.ndarray, norms: np.ndarray, centroids: np.ndarray,
+                     offsets: np.ndarray, *, recall: float = 0.98, n_probes: int = 32, frac: float = 0.01,
+                     sample: int = 50_000, seed: int = 0) -> float:
+    """The margin m for which a row is scored when q.mean + m |residual| >= threshold.
+
+    How far a residual leans towards a query depends on the data (its dimension, how
+    clusters spread), so m is measured, not assumed: probe queries like text queries
+    (cosine 0.3-0.5 to a random cluster mean, the rest a random direction) and data-like
+    ones (a cluster mean) each take the threshold that keeps `frac` of a sample of rows;
+    a hit row i needs m >= (threshold - q.mean_i) / |r_i|. The answer is the largest, over
+    text-like probes, of the `recall` quantile of that need, and at least the median of it
+    over data-like probes.
+    """
+    rng = np.random.default_rng(seed)
+    n, d = embeddings.shape
+    rows = rng.choice(n, min(n, sample), replace=False)
+    x = _unit_rows(embeddings[ids[rows]])
+    sizes = np.diff(offsets)
+    cl = np.repeat(np.arange(len(sizes)), sizes)[rows]
+    r = np.maximum(norms[rows], 1e-9)
+    unit_c = _unit_rows(centroids)
+
+    def need(q):
+        s = x @ q
+        t = np.quantile(s, 1 - frac)
+        hit = s >= t
+        return float(np.quantile((t - centroids[cl[hit]] @ q) / r[hit], recall))
+
+    far, near = [], []
+    for p in range(n_probes):
+        a = unit_c[rng.integers(len(unit_c))]
+        g = rng.standard_normal(d).astype(np.float32)
+        g -= (g @ a) * a
+        g /= np.linalg.norm(g)
+        c = rng.uniform(0.3, 0.5)
+        far.append(need(c * a + np.sqrt(1 - c * c) * g))
+        near.append(need(a))
+    return float(max(max(far), float(np.median(near)), 0.0))
+
+
+@contextmanager
+def _torch_threads(n: int):
+    """Run torch with n intra-op threads inside the block.
+
+    On a loaded machine an OpenMP region waits for its slowest thread: a 2-thread matvec of
+    100 rows took 12 ms beside a busy core, 0.03 ms with one thread. Queries therefore run
+    their many small kernels single-threaded (and split large ones over Python threads).
+    The setting is process-wide, so other torch work in the process shares it meanwhile.
+    """
+    import torch
+
+    old = torch.get_num_threads()
+    if old != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if old != n:
+            torch.set_num_threads(old)
+
+
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="ivf-search")
+    return _POOL
+
+
+def _unit_rows(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float32)
+    return a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+
+
+class IvfIndex:
+    """A loaded IVF index (see build_ivf). Searches are read-only and thread-safe.
+
+    Score of a row: q . mean (float32) + q . residual (bfloat16 inputs, float32 sums,
+    bfloat16 output: error <= 2^-9 |q . residual|, ~1e-4 at 512-d; rows within that of the
+    cut-off are rescored with float32 outputs). A row is scored only if its bound
+    q . mean + margin * |residual| reaches the floor (threshold, or the k-th best so far);
+    margin < 1 makes this a statistical bound, not Cauchy-Schwarz: residuals of unrelated
+    Gaussians are nearly orthogonal to a text query. The bench measures what it costs.
+    """
+
+    merge_gap = 32  # score up to this many unneeded rows rather than split a run
+    parallel_rows = 32768  # below this many rows, thread hand-off costs more than it saves
+
+    def __init__(self, folder: Path):
+        import torch
+
+        self.folder = folder
+        self.meta = json.loads((folder / "meta.json").read_text())
+        n, d = int(self.meta["n"]), int(self.meta["dim"])
+        self.centroids = np.load(folder / "centroids.npy")
+        self.centroids_b = torch.from_numpy(self.centroids).to(torch.bfloat16)
+        self.offsets = np.load(folder / "offsets.npy")
+        self.ids = np.load(folder / "ids.npy", mmap_mode="r")
+        self.norms = np.load(folder / "norms.npy")
+        # Copy-on-write mapping: torch wants a writable array, and nothing ever writes.
+        res = np.load(folder / "residuals.npy", mmap_mode="c")
+        if res.shape != (n, d) or self.ids.shape != (n,) or self.norms.shape != (n,) or self.offsets[-1] != n \
+                or self.centroids.shape != (len(self.offsets) - 1, d):
+            raise StoreError(f"IVF index in {folder} is inconsistent (residuals {res.shape}, ids {self.ids.shape}, "
+                             f"offsets end {self.offsets[-1]}, meta n={n})")
+        self.residuals = torch.from_numpy(res.view(np.int16)).view(torch.bfloat16)
+        self.sizes = np.diff(self.offsets)
+        self.radius = self.norms[self.offsets[:-1]]  # rows are sorted by decreasing norm
+        self.row_cluster = np.repeat(np.arange(len(self.sizes), dtype=np.int32), self.sizes)
+        self.payload = None
+        if self.meta.get("has_payload"):
+            self.payload = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in PAYLOAD_FIELDS}
+        self._row_of_id = None
+
+    @property
+    def n(self) -> int:
+        return int(self.meta["n"])
+
+    def payload_at(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """Payload of the given rows as Hits carries it (rgb as floats in 0..1)."""
+        if self.payload is None:
+            raise StoreError(f"the IVF index in {self.folder} was built without payload arrays; delete it to rebuild")
+        return _payload_from_arrays(self.payload, rows)
+
+    def rows_of_ids(self, ids: np.ndarray) -> np.ndarray:
+        if self._row_of_id is None:
+            r = np.full(int(self.ids.max()) + 1 if self.n else 0, -1, np.int64)
+            r[np.asarray(self.ids)] = np.arange(self.n)
+            self._row_of_id = r
+        return self._row_of_id[ids]
+
+    def _rows_mask(self, rows: np.ndarray, filt: StoreFilter) -> np.ndarray:
+        if self.payload is None:
+            raise StoreError("this IVF index was built without payload arrays, so it cannot filter; delete it to rebuild")
+        m = np.ones(len(rows), bool)
+        if filt.levels() is not None:
+            m &= np.isin(self.payload["level"][rows], filt.levels())
+        if filt.min_weight_sum is not None:
+            m &= self.payload["weight_sum"][rows] >= filt.min_weight_sum
+        if filt.min_n_obs is not None:
+            m &= self.payload["n_obs"][rows] >= filt.min_n_obs
+        return m
+
+    def search(self, Q: np.ndarray, thresholds, limits, filt: StoreFilter | None, margin: float):
+        """Per query (rows, scores), best first. Q [M, D] unit float32."""
+        with _torch_threads(1):
+            return self._search(Q, thresholds, limits, filt, margin)
+
+    def _search(self, Q, thresholds, limits, filt, margin):
+        import torch
+
+        # Cluster bounds from bfloat16 centroids (output error < 2e-3, hence the slack);
+        # exact float32 mean scores only for the clusters that pass.
+        Qb = torch.from_numpy(Q).to(torch.bfloat16).T.contiguous()
+        K = self.centroids_b.shape[0]
+        workers = _pool()._max_workers
+        if K < 8192 or workers < 2:
+            cs_b = (self.centroids_b @ Qb).float().numpy()  # [K, M]
+        else:  # one slice of the centroids per thread (torch releases the GIL)
+            cuts = np.linspace(0, K, workers + 1).astype(int)
+            futs = [_pool().submit(lambda a, b: (self.centroids_b[a:b] @ Qb).float().numpy(), a, b)
+                    for a, b in zip(cuts[:-1], cuts[1:])]
+            cs_b = np.concatenate([f.result() for f in futs])
+        ub_all = cs_b + margin * self.radius[:, None] + 4e-3
+        out = []
+        for j in range(Q.shape[0]):
+            q = Q[j]
+            thr, lim = thresholds[j], limits[j]
+            ub = ub_all[:, j]
+            if lim is None:
+                rows, sc, rs = self._above(q, ub, float(thr), margin, filt)
+                cut = float(thr)
+            else:
+                rows, sc, rs = self._top(q, ub, cs_b[:, j], -np.inf if thr is None else float(thr), int(lim), margin, filt)
+                cut = float(np.partition(sc, len(sc) - lim)[len(sc) - lim]) if len(sc) > lim else -np.inf
+            # Scores within bfloat16 rounding of the cut-off are recomputed with float32
+            # outputs, so that membership does not hinge on a rounding error.
+            border = np.flatnonzero(np.abs(sc - cut) <= _bf16_err(rs))
+            if len(border):
+                sc[border] = self._exact(rows[border], q)
+            keep = np.flatnonzero(sc >= (-np.inf if thr is None else float(thr)))
+            rows, sc = rows[keep], sc[keep]
+            order = np.argsort(-sc, kind="stable")
+            if lim is not None:
+                order = order[:lim]
+            out.append((rows[order], sc[order]))
+        return out
+
+    def _exact(self, rows: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Scores of rows with float32 sums and outputs (residual inputs still bfloat16)."""
+        import torch
+
+        r = self.residuals.index_select(0, torch.from_numpy(np.ascontiguousarray(rows, np.int64))).float()
+        return (r @ torch.from_numpy(q)).numpy() + self.centroids[self.row_cluster[rows]] @ q
+
+    def _top(self, q, ub, cs_b, floor, k, margin, filt):
+        """Top-k above floor, in two passes: score whole clusters until 2k rows are in hand
+        (their k-th score is a lower bound of the true k-th), then run a threshold search
+        at that score."""
+        # Clusters with the best mean scores hold most of the true top-k: 2k of their rows
+        # give a provisional k-th score close to the true one.
+        order = np.argsort(-cs_b, kind="stable")
+        take = order[: int(np.searchsorted(np.cumsum(self.sizes[order]), 2 * k)) + 1]
+        rows, sc, _ = self._above(q, ub, floor, margin, filt, clusters=take)
+        sc_ok = sc[sc >= floor]
+        if len(sc_ok) >= k:
+            t1 = float(np.partition(sc_ok, len(sc_ok) - k)[len(sc_ok) - k])
+        else:  # a selective filter: fall back to everything above the floor
+            t1 = floor
+        if t1 == -np.inf:
+            t1 = float(np.min(ub)) - 1.0  # every bound passes: scan everything
+        return self._above(q, ub, t1, margin, filt)
+
+    def _above(self, q, ub, t: float, margin: float, filt, clusters=None):
+        """Rows whose bound reaches t (or every row of `clusters`), scored; returns those
+        with score >= t less the bfloat16 rounding of their residual score."""
+        import torch
+
+        cl = np.flatnonzero(ub >= t) if clusters is None else np.sort(clusters)
+        if len(cl) == 0:
+            return np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32)
+        cs = self.centroids[cl] @ q  # exact mean scores of the candidate clusters
+        # a row needs |residual| >= need
+        need = (t - cs) / margin if clusters is None else np.full(len(cl), -np.inf, np.float32)
+        start, size = self.offsets[cl], self.sizes[cl]
+        # Vectorised binary search of each cluster's decreasing norms for its prefix length.
+        lo, hi = np.zeros(len(cl), np.int64), size.copy()
+        while True:
+            active = lo < hi
+            if not active.any():
+                break
+            mid = (lo + hi) // 2
+            ok = self.norms[np.minimum(start + mid, self.n - 1)] >= need
+            lo = np.where(active & ok, mid + 1, lo)
+            hi = np.where(active & ~ok, mid, hi)
+        keep = lo > 0
+        cl, cs, s, e = cl[keep], cs[keep], start[keep], start[keep] + lo[keep]
+        if len(cl) == 0:
+            return np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32)
+        row_cs = np.zeros(len(self.sizes), np.float32)
+        row_cs[cl] = cs
+        in_run = np.zeros(len(self.sizes), bool)
+        in_run[cl] = True
+        # Prefixes close together on disk merge into one run (the rows between are scored
+        # and dropped: cheaper than another call); the runs' rows are then gathered into
+        # one block per worker thread and scored with one matvec each.
+        brk = np.flatnonzero(s[1:] - e[:-1] > self.merge_gap)
+        run_s = np.concatenate([s[:1], s[brk + 1]])
+        run_e = np.concatenate([e[brk], e[-1:]])
+        lens = run_e - run_s
+        rows = np.repeat(run_s - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
+        q_b = torch.from_numpy(q).to(torch.bfloat16)
+
+        def score(r):
+            if len(r) == 0:
+                return r, np.empty(0, np.float32), np.empty(0, np.float32)
+            if r[-1] - r[0] + 1 == len(r):  # one contiguous run: no gather
+                block = self.residuals[int(r[0]):int(r[-1]) + 1]
+            else:
+                block = self.residuals.index_select(0, torch.from_numpy(r))
+            rc = self.row_cluster[r]
+            rs = torch.mv(block, q_b).float().numpy()
+            sc = rs + row_cs[rc]
+            keep = (sc >= t - _bf16_err(rs)) & in_run[rc]  # gap rows (not of a candidate cluster) never count
+            if filt is not None and not filt.is_empty():
+                keep &= self._rows_mask(r, filt)
+            idx = np.flatnonzero(keep)
+            return r[idx], sc[idx], rs[idx]
+
+        workers = _pool()._max_workers
+        if len(rows) < self.parallel_rows or workers < 2:
+            rows_out, scores_out, res_out = score(rows)
+        else:  # torch releases the GIL: chunks score in parallel threads
+            parts = [f.result() for f in [_pool().submit(score, c) for c in np.array_split(rows, workers)]]
+            rows_out, scores_out, res_out = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        return rows_out.astype(np.int64), scores_out.astype(np.float32), res_out
+
+
+# ----------------------------------------------------------------------------- Qdrant Edge
+
+
+def _claim(root: Path):
+    """An exclusive lock on the store folder, held while the store is open.
+
+    Qdrant Edge locks its write-ahead log, but with the log off (the default) nothing
+    would stop two handles writing one shard. flock is released when the process dies,
+    so a killed population leaves no stale lock.
+    """
+    import fcntl
+
+    f = open(root / ".lock", "a+")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise StoreError(f"the store at {root} is open in another process (or twice in this one): a store has one "
+                         f"owner. Close it there, or query through that owner.") from None
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+class EdgeStore:
+    """The embedded store: a Qdrant Edge shard in `<path>/qdrant`, plus `<path>/ivf`.
+
+    `<path>/manifest.json` records the provenance, the engine settings, and how far a
+    population got; it is rewritten atomically after every persisted batch.
+    """
+
+    def __init__(self, config: StoreConfig, provenance: Provenance):
+        import qdrant_edge as qe
+
+        if config.path is None:
+            raise StoreError("StoreConfig.path is required for the edge backend: a folder in the run's output "
+                             "directory, e.g. outputs/<scene>/store")
+        self._qe = qe
+        self.config = config
+        self.provenance = provenance
+        self.dim = int(provenance.encoder_dim)
+        self.root = Path(config.path)
+        self.manifest_path = self.root / "manifest.json"
+        self.shard_path = self.root / "qdrant"
+        self.ivf_path = self.root / "ivf"
+        self._ivf: IvfIndex | None = None
+        self._lock = threading.Lock()
+        self.last_population_timings: dict[str, float] = {}
+        self._owner = None
+        self.shard = None
+        self._reopen_batches = max(1, 262_144 // max(1, int(config.batch_size)))
+        if self.manifest_path.exists() or not (self.root.exists() and any(self.root.iterdir())):
+            self.root.mkdir(parents=True, exist_ok=True)
+            self._owner = _claim(self.root)
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        qe, provenance = self._qe, self.provenance
+        if self.manifest_path.exists():
+            try:
+                self.manifest = json.loads(self.manifest_path.read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                raise StoreError(f"{self.manifest_path} is unreadable ({e}): the store is damaged; delete {self.root} "
+                                 f"and populate it again") from e
+            if self.manifest.get("format") != FORMAT:
+                raise StoreError(f"{self.root} is not a lang-splat-vdb store (format {self.manifest.get('format')!r})")
+            _check_provenance(self.manifest["provenance"], provenance, str(self.root))
+            self._check_engine()
+            if not self.shard_path.is_dir():
+                raise StoreError(f"{self.root} has a manifest but no Qdrant shard folder {self.shard_path}: the store is "
+                                 f"damaged; delete {self.root} and populate it again")
+            self.shard = self._load_shard()
+            self._check_count()
+        else:
+            if self._owner is None:
+                raise StoreError(f"{self.root} exists, is not empty and has no manifest.json: not a store (or a damaged "
+                                 f"one). Point StoreConfig.path at an empty or new folder.")
+            self.manifest = {"format": FORMAT, "provenance": dataclasses.asdict(provenance), "dim": self.dim,
+                             "distance": "cosine", "engine": self._engine_record(), "generation": 0,
+                             "population": None}
+            self.shard = qe.EdgeShard.create(str(self.shard_path), self._edge_config())
+            _write_json_atomic(self.manifest_path, self.manifest)
+
+    # --- engine settings
+
+    def _engine_record(self) -> dict:
+        c = self.config
+        return {"index": c.resolved_index()} | {k: getattr(c, k) for k in ("hnsw_m", "hnsw_ef_construct", "hnsw_full_scan_threshold",
+                                           "quantization", "product_compression", "binary_encoding", "on_disk",
+                                           "datatype", "wal")}
+
+    def _check_engine(self) -> None:
+        """Refuse settings that the shard on disk cannot serve (they are fixed at creation)."""
+        built = self.manifest.get("engine", {})
+        built_index = built.get("index", "auto")
+        built_index = "ivf" if built_index == "auto" else built_index
+        now = self.config.resolved_index()
+        graph = {"hnsw": True, "ivf": False, "exact": False}
+        fixed = ("quantization", "datatype", "wal") + (("hnsw_m", "hnsw_ef_construct") if now == "hnsw" else ())
+        diffs = [f"{k}={built.get(k)!r} (asked {getattr(self.config, k)!r})" for k in fixed
+                 if k in built and built[k] != getattr(self.config, k)]
+        if graph[now] != graph[built_index]:
+            diffs.insert(0, f"index={built_index!r} (asked {now!r})")
+        if diffs:
+            raise StoreError(f"the store at {self.root} was built with {', '.join(diffs)}; these are fixed when the "
+                             f"store is made. Use the settings it was built with, or populate a new store with "
+                             f"overwrite=True / another path. (Switching between 'ivf' and 'exact' is allowed.)")
+
+    def _edge_config(self):
+        qe, c = self._qe, self.config
+        index = c.resolved_index()
+        quant = None
+        if c.quantization == "int8":
+            quant = qe.ScalarQuantizationConfig(type=qe.ScalarType.Int8, quantile=0.99, always_ram=True)
+        elif c.quantization == "product":
+            quant = qe.ProductQuantizationConfig(compression=getattr(qe.CompressionRatio, c.product_compression.upper()),
+                                                 always_ram=True)
+        elif c.quantization == "binary":
+            enc = {"one_bit": "OneBit", "one_and_half_bits": "OneAndHalfBits", "two_bits": "TwoBits"}[c.binary_encoding]
+            quant = qe.BinaryQuantizationConfig(always_ram=True, encoding=getattr(qe.BinaryQuantizationEncoding, enc),
+                                                query_encoding=qe.BinaryQuantizationQueryEncoding.Scalar8Bits)
+        on_disk = (index == "ivf") if c.on_disk is None else c.on_disk
+        vec = qe.EdgeVectorParams(size=self.dim, distance=qe.Distance.Cosine,
+                                  memory=qe.Memory.Cold if on_disk else qe.Memory.Cached,
+                                  datatype=qe.VectorStorageDatatype.Float16 if c.datatype == "float16" else None)
+        # ivf and exact build no graph (m=0): its cost is what the IVF avoids. Without
+        # quantization they never run the optimizer either (it would only rewrite segments).
+        hnsw = qe.HnswIndexConfig(m=c.hnsw_m if index == "hnsw" else 0, ef_construct=c.hnsw_ef_construct,
+                                  full_scan_threshold=c.hnsw_full_scan_threshold)
+        opt = None
+        if index != "hnsw" and quant is None:
+            opt = qe.EdgeOptimizersConfig(indexing_threshold=2**40)
+        return qe.EdgeConfig(vectors=vec, hnsw_config=hnsw, quantization_config=quant, optimizers=opt,
+                             wal_enabled=c.wal)
+
+    def _load_shard(self):
+        try:
+            return self._qe.EdgeShard.load(str(self.shard_path))
+        except Exception as e:  # noqa: BLE001  (the bindings raise plain Exception subclasses)
+            msg = str(e)
+            if "WouldBlock" in msg or "lock" in msg.lower():
+                raise StoreError(f"the store at {self.root} is open in another process (or twice in this one): "
+                                 f"Qdrant Edge allows one owner. Close it there, or query through that owner.") from e
+            raise StoreError(f"cannot load the Qdrant shard in {self.shard_path} ({msg}): the store is damaged; delete "
+                             f"{self.root} and populate it again") from e
+
+    def _check_count(self) -> None:
+        pop = self.manifest.get("population") or {}
+        done = int(pop.get("done", 0))
+        have = self.count()
+        if have < done:
+            raise StoreError(f"the Qdrant shard in {self.shard_path} holds {have} points but the manifest says {done} "
+                             f"were stored: the store is damaged; delete {self.root} and populate it again")
+
+    # --- population
+
+    def populate(self, embeddings, *, xyz, rgb, weight_sum, n_obs, level=0, overwrite: bool = False) -> None:
+        """Store N Gaussians (ids 0..N-1) in batches; resumes an interrupted population.
+
+        embeddings [N, D] (any float dtype; normalised by the cosine metric); xyz [N, 3]
+        capture frame; rgb [N, 3] in 0..1; weight_sum [N]; n_obs [N]; level [N] or one int.
+        Calling it again with the same inputs after a crash or kill continues after the last
+        persisted batch (a re-sent batch overwrites the same ids: nothing is duplicated).
+        A complete store with the same inputs is left as it is; different inputs need
+        overwrite=True (or another path).
+        """
+        emb, arrays = _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, self.dim)
+        n = emb.shape[0]
+        fp = _fingerprint(emb, arrays["xyz"])
+        pop = self.manifest.get("population")
+        if pop is not None and (pop["fingerprint"] != fp or pop["n_total"] != n):
+            if not overwrite:
+                state = "complete" if pop.get("complete") else f"partial ({pop['done']} of {pop['n_total']})"
+                raise StoreError(f"the store at {self.root} holds a {state} population of other embeddings "
+                                 f"(N={pop['n_total']}); pass overwrite=True to replace it, or use another path")
+            self._reset()
+            pop = None
+        if pop is not None and pop.get("complete"):
+            if self.config.resolved_index() == "ivf":
+                self._ensure_ivf(emb, arrays)
+            return
+        start = 0 if pop is None else int(pop["done"])
+        self.manifest["population"] = {"n_total": n, "fingerprint": fp, "done": start, "complete": False}
+        self.manifest["generation"] = int(self.manifest.get("generation", 0)) + 1
+        _write_json_atomic(self.manifest_path, self.manifest)
+        timings: dict[str, float] = {}
+        t0, c0 = time.perf_counter(), time.thread_time()
+        with _torch_threads(1):  # one core builds the IVF, the other feeds Qdrant
+            ivf_thread, ivf_error = self._start_ivf_build(emb, arrays, timings)
+            self._upsert_batches(emb, arrays, start, n)
+            self.shard.flush()
+            timings["upsert_s"] = time.perf_counter() - t0
+            timings["upsert_cpu_s"] = time.thread_time() - c0  # this thread only
+            if self.config.resolved_index() != "ivf" or self.config.quantization != "none":
+                t = time.perf_counter()
+                self._index_in_qdrant()
+                timings["qdrant_index_s"] = time.perf_counter() - t
+            if ivf_thread is not None:
+                t = time.perf_counter()
+                ivf_thread.join()
+                timings["ivf_wait_s"] = time.perf_counter() - t
+                if ivf_error:
+                    raise ivf_error[0]
+        self.manifest["population"]["complete"] = True
+        _write_json_atomic(self.manifest_path, self.manifest)
+        # Reopening unmaps the pages that writing touched (~1 KB a point in RSS otherwise).
+        self.shard.close()
+        self.shard = self._load_shard()
+        timings["total_s"] = time.perf_counter() - t0
+        self.last_population_timings = timings
+
+    def _start_ivf_build(self, emb, arrays, timings):
+        """The IVF is built from the caller's arrays on a second thread while the main thread
+        feeds Qdrant: torch and numpy release the GIL, the bindings' conversions hold it."""
+        if self.config.resolved_index() != "ivf":
+            return None, []
+        errors: list[BaseException] = []
+        generation = self.manifest["generation"]
+
+        def build():
+            try:
+                t, c = time.perf_counter(), time.thread_time()
+                build_ivf(emb, self.ivf_path, leaf_size=self.config.ivf_leaf_size, seed=self.config.seed,
+                          recall=self.config.ivf_recall, payload=arrays, meta={"generation": generation})
+                timings["ivf_build_s"] = time.perf_counter() - t
+                timings["ivf_build_cpu_s"] = time.thread_time() - c
+            except BaseException as e:  # noqa: BLE001  (re-raised on the main thread)
+                errors.append(e)
+
+        self._ivf = None
+        thread = threading.Thread(target=build, name="ivf-build", daemon=True)
+        thread.start()
+        return thread, errors
+
+    def _upsert_batches(self, emb, arrays, start: int, n: int) -> None:
+        qe = self._qe
+        bs = int(self.config.batch_size)
+        with _progress_bar(n, start, self.config.progress, "store") as bar:
+            for s in range(start, n, bs):
+                e = min(n, s + bs)
+                block = _clean_block(emb[s:e], s)
+                pays = _payload_dicts(arrays, s, e)
+                # memoryview: the bindings read the float32 buffer directly (~1 us a point,
+                # against ~20 us for a Python list of 512 floats).
+                pts = [qe.Point(s + i, memoryview(block[i]), pays[i]) for i in range(e - s)]
+                self.shard.update(qe.UpdateOperation.upsert_points(pts))
+                if not self.config.wal:
+                    self.shard.flush()  # without a WAL only flushed points survive a kill
+                self.manifest["population"]["done"] = e
+                _write_json_atomic(self.manifest_path, self.manifest)
+                bar.update(e - s)
+                if (e // bs) % self._reopen_batches == 0 and e < n:
+                    # Pages the engine wrote stay mapped, and count in RSS, until the shard is
+                    # closed (~1.2 KB a point): reopening now and then bounds the peak.
+                    self.shard.close()
+                    self.shard = self._load_shard()
+
+    def _index_in_qdrant(self) -> None:
+        """Payload indexes for Qdrant-side filters, then the optimizer (HNSW and/or quantization)."""
+        qe = self._qe
+        for fname, schema in (("level", qe.PayloadSchemaType.Integer), ("n_obs", qe.PayloadSchemaType.Integer),
+                              ("weight_sum", qe.PayloadSchemaType.Float)):
+            self.shard.update(qe.UpdateOperation.create_field_index(fname, schema))
+        self.shard.optimize()
+
+    def _reset(self) -> None:
+        self.shard.close()
+        shutil.rmtree(self.shard_path, ignore_errors=True)
+        shutil.rmtree(self.ivf_path, ignore_errors=True)
+        self._ivf = None
+        self.shard = self._qe.EdgeShard.create(str(self.shard_path), self._edge_config())
+        self.manifest["population"] = None
+        _write_json_atomic(self.manifest_path, self.manifest)
+
+    # --- the IVF beside the collection
+
+    def _ensure_ivf(self, emb=None, arrays=None) -> IvfIndex:
+        """The loaded IVF, (re)built when missing or stale: from the given arrays, else from Qdrant."""
+        if self._ivf is not None:
+            return self._ivf
+        with self._lock:
+            if self._ivf is not None:
+                return self._ivf
+            gen = self.manifest.get("generation")
+            meta_path = self.ivf_path / "meta.json"
+            fresh = False
+            if meta_path.exists():
+                try:
+                    fresh = json.loads(meta_path.read_text()).get("generation") == gen
+                except (OSError, json.JSONDecodeError):
+                    fresh = False
+            if fresh:
+                try:
+                    self._ivf = IvfIndex(self.ivf_path)
+                    return self._ivf
+                except (StoreError, OSError, ValueError) as e:
+                    warnings.warn(f"IVF index in {self.ivf_path} is unusable ({e}); rebuilding it from the Qdrant collection")
+            if emb is None:
+                emb, arrays = self._read_all()
+            build_ivf(emb, self.ivf_path, leaf_size=self.config.ivf_leaf_size, seed=self.config.seed,
+                      recall=self.config.ivf_recall, payload=arrays, meta={"generation": gen})
+            self._ivf = IvfIndex(self.ivf_path)
+            return self._ivf
+
+    def _read_all(self):
+        """Every point's vector and payload, read back from Qdrant (the source of truth)."""
+        qe = self._qe
+        n = self.count()
+        emb = np.empty((n, self.dim), np.float32)
+        arrays = {"xyz": np.empty((n, 3), np.float32), "rgb": np.empty((n, 3), np.uint8),
+                  "weight_sum": np.empty(n, np.float32), "n_obs": np.empty(n, np.int32), "level": np.empty(n, np.int32)}
+        offset = None
+        seen = 0
+        with _progress_bar(n, 0, self.config.progress, "rebuild ivf from qdrant") as bar:
+            while True:
+                recs, offset = self.shard.scroll(qe.ScrollRequest(offset=offset, limit=4096, with_payload=True,
+                                                                  with_vector=True))
+                for r in recs:
+                    i = int(r.id)
+                    v = r.vector[""] if isinstance(r.vector, dict) else r.vector
+                    emb[i] = v
+                    p = r.payload
+                    arrays["xyz"][i] = p["xyz"]
+                    arrays["rgb"][i] = p["rgb"]
+                    arrays["weight_sum"][i] = p["weight_sum"]
+                    arrays["n_obs"][i] = p["n_obs"]
+                    arrays["level"][i] = p["level"]
+                seen += len(recs)
+                bar.update(len(recs))
+                if offset is None or not recs:
+                    break
+        if seen != n:
+            raise StoreError(f"read {seen} points back from {self.shard_path}, expected {n}: the store is damaged")
+        return emb, arrays
+
+    # --- queries
+
+    def search(self, queries, *, threshold=None, limit=None, filter: StoreFilter | None = None,
+               with_payload: bool = False) -> list[Hits]:
+        """Gaussians whose cosine similarity to each query reaches `threshold`, best first,
+        at most `limit` of them (at least one of the two must be given).
+
+        queries [D] or [Q, D]; threshold and limit: one value or one per query. Returns one
+        Hits per query. with_payload adds xyz, rgb, weight_sum, n_obs, level.
+        """
+        Q = _as_queries(queries, self.dim)
+        thr = _per_query(threshold, len(Q), "threshold")
+        lim = _per_query(limit, len(Q), "limit")
+        for t, l in zip(thr, lim):
+            if t is None and l is None:
+                raise StoreError("give a threshold, a limit, or both (a query with neither would return every Gaussian)")
+            if l is not None and int(l) < 1:
+                raise StoreError(f"limit must be >= 1, got {l}")
+        self._require_complete()
+        if self.config.resolved_index() == "ivf":
+            ivf = self._ensure_ivf()
+            out = []
+            margin = ivf.meta["margin"] if self.config.ivf_margin is None else self.config.ivf_margin
+            for rows, sc in ivf.search(Q, thr, lim, filter, margin):
+                ids = np.asarray(ivf.ids[rows], np.int64)
+                payload = ivf.payload_at(rows) if with_payload else None
+                out.append(Hits(ids, sc, payload))
+            return out
+        return self._qdrant_search(Q, thr, lim, filter, with_payload)
+
+    def _require_complete(self):
+        pop = self.manifest.get("population")
+        if pop is None:
+            raise StoreError(f"the store at {self.root} is empty: populate it first")
+        if not pop.get("complete"):
+            raise StoreError(f"the store at {self.root} was populated {pop['done']} of {pop['n_total']} points and "
+                             f"then interrupted: call populate() again with the same inputs to finish it")
+
+    def _qdrant_filter(self, filt: StoreFilter | None):
+        qe = self._qe
+        if filt is None or filt.is_empty():
+            return None
+        must = []
+        if filt.levels() is not None:
+            must.append(qe.FieldCondition(key="level", match=qe.MatchAny(filt.levels())))
+        if filt.min_weight_sum is not None:
+            must.append(qe.FieldCondition(key="weight_sum", range=qe.RangeFloat(gte=float(filt.min_weight_sum))))
+        if filt.min_n_obs is not None:
+            must.append(qe.FieldCondition(key="n_obs", range=qe.RangeFloat(gte=float(filt.min_n_obs))))
+        return qe.Filter(must=must)
+
+    def _search_params(self):
+        qe, c = self._qe, self.config
+        quant = None
+        if c.quantization != "none":
+            quant = qe.QuantizationSearchParams(rescore=c.rescore, oversampling=c.oversampling)
+        return qe.SearchParams(hnsw_ef=c.hnsw_ef, exact=c.resolved_index() == "exact", quantization=quant)
+
+    def _qdrant_search(self, Q, thr, lim, filt, with_payload):
+        qe = self._qe
+        n = self.count()
+        f = self._qdrant_filter(filt)
+        params = self._search_params()
+        reqs = [qe.QueryRequest(limit=int(l) if l is not None else max(n, 1), query=qe.Query.Nearest(q.tolist()),
+                                score_threshold=None if t is None else float(t), filter=f, params=params,
+                                with_payload=with_payload)
+                for q, t, l in zip(Q, thr, lim)]
+        return [_hits_from_points(r, with_payload) for r in self.shard.query_batch(qe.QueryBatchRequest(reqs))]
+
+    def retrieve(self, ids, with_vectors: bool = False) -> dict[str, np.ndarray]:
+        """Payload (and vectors) of the given Gaussians, read from Qdrant. Unknown ids raise."""
+        ids = np.asarray(ids, np.int64).ravel()
+        recs = self.shard.retrieve([int(i) for i in ids], with_payload=True, with_vector=with_vectors)
+        by_id = {int(r.id): r for r in recs}
+        missing = [int(i) for i in ids if int(i) not in by_id]
+        if missing:
+            raise StoreError(f"Gaussian ids not in the store: {missing[:10]}{' ...' if len(missing) > 10 else ''} "
+                             f"(it holds {self.count()} points, ids 0..{self.count() - 1})")
+        ordered = [by_id[int(i)] for i in ids]
+        out = _hits_from_points([_Scored(r) for r in ordered], True).payload
+        out["ids"] = ids
+        if with_vectors:
+            out["vectors"] = np.asarray([r.vector[""] if isinstance(r.vector, dict) else r.vector for r in ordered],
+                                        np.float32).reshape(len(ids), self.dim)
+        return out
+
+    def count(self) -> int:
+        return int(self.shard.count(self._qe.CountRequest(exact=True)))
+
+    def info(self) -> dict:
+        i = self.shard.info()
+        return {"backend": "edge", "path": str(self.root), "points": i.points_count, "segments": i.segments_count,
+                "indexed_vectors": i.indexed_vectors_count, "index": self.config.resolved_index(),
+                "provenance": self.manifest["provenance"], "population": self.manifest.get("population")}
+
+    def close(self) -> None:
+        if getattr(self, "shard", None) is not None:
+            self.shard.close()
+            self.shard = None
+        self._ivf = None
+        if getattr(self, "_owner", None) is not None:
+            self._owner.close()  # releases the lock
+            self._owner = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@dataclass
+class _Scored:
+    """A retrieved record seen as a scored point (score 1), to share the payload decoding."""
+
+    rec: object
+    score: float = 1.0
+
+    @property
+    def id(self):
+        return self.rec.id
+
+    @property
+    def payload(self):
+        return self.rec.payload
+
+
+# ----------------------------------------------------------------------------- remote Qdrant
+
+
+class RemoteStore:
+    """A Qdrant server or cluster through qdrant-client (or its local mode, for tests).
+
+    The provenance and population progress live in the collection's metadata. Queries use
+    the server's own index (HNSW by default, or exact), with its quantization if configured.
+    """
+
+    def __init__(self, config: StoreConfig, provenance: Provenance, create: bool = True):
+        from qdrant_client import QdrantClient
+
+        self.config = config
+        self.provenance = provenance
+        self.dim = int(provenance.encoder_dim)
+        self.name = config.collection
+        self.last_population_timings: dict[str, float] = {}
+        if config.resolved_index() == "ivf":
+            raise StoreError("index='ivf' is for the edge backend (its files sit beside the shard); a remote store "
+                             "uses the server's index: index='hnsw' or 'exact'")
+        timeout = max(1, int(math.ceil(config.timeout_s)))
+        if config.url and config.url.startswith(("http://", "https://")):
+            self.where = config.url
+            self.client = QdrantClient(url=config.url, api_key=config.api_key, timeout=timeout,
+                                       check_compatibility=False)
+        elif config.url == ":memory:":
+            self.where = ":memory:"
+            self.client = QdrantClient(location=":memory:")
+        elif config.url is None and config.path is not None:
+            self.where = str(config.path)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self.client = QdrantClient(path=str(config.path))
+        else:
+            raise StoreError(f"StoreConfig.url={config.url!r}: give http(s)://host:port of a Qdrant server, ':memory:', "
+                             f"or no url and a path (qdrant-client's local mode, for tests)")
+        exists = self._call("check the collection", self.client.collection_exists, self.name)
+        if exists:
+            meta = (self._call("read the collection", self.client.get_collection, self.name).config.metadata or {})
+            rec = meta.get(_MANIFEST_KEY)
+            if rec is None:
+                raise StoreError(f"collection {self.name!r} at {self.where} was not made by lang-splat-vdb (no "
+                                 f"'{_MANIFEST_KEY}' metadata); choose another StoreConfig.collection")
+            _check_provenance(rec["provenance"], provenance, f"{self.where} collection {self.name!r}")
+            self.manifest = rec
+            pop = rec.get("population") or {}
+            have = self.count()
+            if have < int(pop.get("done", 0)):
+                raise StoreError(f"collection {self.name!r} holds {have} points but its record says {pop['done']} were "
+                                 f"stored: it was changed outside lang-splat-vdb; delete it and populate again")
+        elif not create:
+            raise StoreError(f"no collection {self.name!r} at {self.where}: populate it first (or check "
+                             f"StoreConfig.collection)")
+        else:
+            self.manifest = {"format": FORMAT, "provenance": dataclasses.asdict(provenance), "dim": self.dim,
+                             "distance": "cosine", "generation": 0, "population": None}
+            self._create()
+
+    def _call(self, what: str, fn, *args, **kwargs):
+        """fn(*args, **kwargs) with retries on transport errors, and a clear error at the end."""
+        import httpx
+        from qdrant_client.http.exceptions import ResponseHandlingException, UnexpectedResponse
+
+        delay = 0.2
+        for attempt in range(max(1, self.config.retries)):
+            try:
+                return fn(*args, **kwargs)
+            except (ResponseHandlingException, httpx.TransportError, ConnectionError) as e:
+                last = e
+                if attempt + 1 < self.config.retries:
+                    time.sleep(delay)
+                    delay *= 2
+            except UnexpectedResponse as e:
+                if e.status_code in (401, 403):
+                    raise StoreError(f"Qdrant at {self.where} refused the API key ({e.status_code}) while trying to "
+                                     f"{what}: check StoreConfig.api_key") from e
+                raise StoreError(f"Qdrant at {self.where} answered {e.status_code} while trying to {what}: "
+                                 f"{e.content[:300]!r}") from e
+        raise StoreError(f"cannot reach Qdrant at {self.where} to {what} after {self.config.retries} attempts "
+                         f"(timeout {self.config.timeout_s:g} s each): {last}. Is the server running and the url right?") from last
+
+    def _create(self):
+        from qdrant_client import models
+
+        c = self.config
+        quant = None
+        if c.quantization == "int8":
+            quant = models.ScalarQuantization(scalar=models.ScalarQuantizationConfig(type=models.ScalarType.INT8,
+                                                                                       quantile=0.99, always_ram=True))
+        elif c.quantization == "product":
+            quant = models.ProductQuantization(product=models.ProductQuantizationConfig(
+                compression=models.CompressionRatio(c.product_compression), always_ram=True))
+        elif c.quantization == "binary":
+            quant = models.BinaryQuantization(binary=models.BinaryQuantizationConfig(always_ram=True))
+        vectors = models.VectorParams(size=self.dim, distance=models.Distance.COSINE, on_disk=c.on_disk,
+                                      datatype=models.Datatype.FLOAT16 if c.datatype == "float16" else None)
+        hnsw = models.HnswConfigDiff(m=c.hnsw_m if c.resolved_index() == "hnsw" else 0,
+                                     ef_construct=c.hnsw_ef_construct, full_scan_threshold=c.hnsw_full_scan_threshold)
+        self._call("create the collection", self.client.create_collection, self.name, vectors_config=vectors,
+                   shard_number=c.shard_number, replication_factor=c.replication_factor,
+                   write_consistency_factor=c.write_consistency_factor, hnsw_config=hnsw,
+                   quantization_config=quant, metadata={_MANIFEST_KEY: self.manifest})
+        for fname, schema in (("level", models.PayloadSchemaType.INTEGER), ("n_obs", models.PayloadSchemaType.INTEGER),
+                              ("weight_sum", models.PayloadSchemaType.FLOAT)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # local mode warns that it has no payload indexes
+                self._call("index the payload", self.client.create_payload_index, self.name, fname, schema)
+
+    def _save_manifest(self):
+        self._call("record progress", self.client.update_collection, self.name, metadata={_MANIFEST_KEY: self.manifest})
+
+    def populate(self, embeddings, *, xyz, rgb, weight_sum, n_obs, level=0, overwrite: bool = False) -> None:
+        """As EdgeStore.populate; progress is recorded in the collection metadata per batch."""
+        from qdrant_client import models
+
+        emb, arrays = _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, self.dim)
+        n = emb.shape[0]
+        fp = _fingerprint(emb, arrays["xyz"])
+        pop = self.manifest.get("population")
+        if pop is not None and (pop["fingerprint"] != fp or pop["n_total"] != n):
+            if not overwrite:
+                state = "complete" if pop.get("complete") else f"partial ({pop['done']} of {pop['n_total']})"
+                raise StoreError(f"collection {self.name!r} at {self.where} holds a {state} population of other "
+                                 f"embeddings (N={pop['n_total']}); pass overwrite=True to replace it")
+            self._call("drop the collection", self.client.delete_collection, self.name)
+            self.manifest["population"] = None
+            self._create()
+            pop = None
+        if pop is not None and pop.get("complete"):
+            return
+        start = 0 if pop is None else int(pop["done"])
+        self.manifest["population"] = {"n_total": n, "fingerprint": fp, "done": start, "complete": False}
+        self.manifest["generation"] = int(self.manifest.get("generation", 0)) + 1
+        self._save_manifest()
+        t0 = time.perf_counter()
+        bs = int(self.config.batch_size)
+        with _progress_bar(n, start, self.config.progress, "store") as bar:
+            for s in range(start, n, bs):
+                e = min(n, s + bs)
+                block = _clean_block(emb[s:e], s)
+                batch = models.Batch(ids=list(range(s, e)), vectors=block.tolist(), payloads=_payload_dicts(arrays, s, e))
+                self._call("upsert points", self.client.upsert, self.name, points=batch, wait=True)
+                self.manifest["population"]["done"] = e
+                self._save_manifest()
+                bar.update(e - s)
+        self.manifest["population"]["complete"] = True
+        self._save_manifest()
+        self.last_population_timings = {"upsert_s": time.perf_counter() - t0}
+
+    def _filter(self, filt: StoreFilter | None):
+        from qdrant_client import models
+
+        if filt is None or filt.is_empty():
+            return None
+        must = []
+        if filt.levels() is not None:
+            must.append(models.FieldCondition(key="level", match=models.MatchAny(any=filt.levels())))
+        if filt.min_weight_sum is not None:
+            must.append(models.FieldCondition(key="weight_sum", range=models.Range(gte=float(filt.min_weight_sum))))
+        if filt.min_n_obs is not None:
+            must.append(models.FieldCondition(key="n_obs", range=models.Range(gte=float(filt.min_n_obs))))
+        return models.Filter(must=must)
+
+    def search(self, queries, *, threshold=None, limit=None, filter: StoreFilter | None = None,
+               with_payload: bool = False) -> list[Hits]:
+        """As EdgeStore.search."""
+        from qdrant_client import models
+
+        Q = _as_queries(queries, self.dim)
+        thr = _per_query(threshold, len(Q), "threshold")
+        lim = _per_query(limit, len(Q), "limit")
+        for t, l in zip(thr, lim):
+            if t is None and l is None:
+                raise StoreError("give a threshold, a limit, or both (a query with neither would return every Gaussian)")
+            if l is not None and int(l) < 1:
+                raise StoreError(f"limit must be >= 1, got {l}")
+        pop = self.manifest.get("population")
+        if pop is None or not pop.get("complete"):
+            raise StoreError(f"collection {self.name!r} at {self.where} is not fully populated "
+                             f"({'empty' if pop is None else str(pop['done']) + ' of ' + str(pop['n_total'])}): "
+                             f"call populate() (again, with the same inputs) first")
+        n = self.count()
+        c = self.config
+        quant = models.QuantizationSearchParams(rescore=c.rescore, oversampling=c.oversampling) \
+            if c.quantization != "none" else None
+        params = models.SearchParams(hnsw_ef=c.hnsw_ef, exact=c.resolved_index() == "exact", quantization=quant)
+        f = self._filter(filter)
+        reqs = [models.QueryRequest(query=q.tolist(), limit=int(l) if l is not None else max(n, 1),
+                                    score_threshold=None if t is None else float(t), filter=f, params=params,
+                                    with_payload=with_payload)
+                for q, t, l in zip(Q, thr, lim)]
+        res = self._call("search", self.client.query_batch_points, self.name, requests=reqs)
+        return [_hits_from_points(r.points, with_payload) for r in res]
+
+    def retrieve(self, ids, with_vectors: bool = False) -> dict[str, np.ndarray]:
+        """As EdgeStore.retrieve."""
+        ids = np.asarray(ids, np.int64).ravel()
+        recs = self._call("retrieve points", self.client.retrieve, self.name, [int(i) for i in ids],
+                          with_payload=True, with_vectors=with_vectors)
+        by_id = {int(r.id): r for r in recs}
+        missing = [int(i) for i in ids if int(i) not in by_id]
+        if missing:
+            raise StoreError(f"Gaussian ids not in the store: {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+        ordered = [by_id[int(i)] for i in ids]
+        out = _hits_from_points([_Scored(r) for r in ordered], True).payload
+        out["ids"] = ids
+        if with_vectors:
+            out["vectors"] = np.asarray([r.vector for r in ordered], np.float32).reshape(len(ids), self.dim)
+        return out
+
+    def count(self) -> int:
+        return int(self._call("count points", self.client.count, self.name, exact=True).count)
+
+    def info(self) -> dict:
+        return {"backend": "remote", "url": self.where, "collection": self.name, "points": self.count(),
+                "index": self.config.resolved_index(), "provenance": self.manifest["provenance"],
+                "population": self.manifest.get("population")}
+
+    def close(self) -> None:
+        if getattr(self, "client", None) is not None:
+            self.client.close()
+            self.client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,446 @@
+"""The vector store, against exact numpy search, for both backends.
+
+The embedded store (Qdrant Edge + IVF) and the remote one (qdrant-client, here in its local
+mode: no Qdrant server can run on these machines) pass the same behavioural tests; the
+edge store also survives a real kill of the process populating it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lang_splat_vdb.store import (
+    Hits,
+    Provenance,
+    StoreConfig,
+    StoreError,
+    StoreFilter,
+    VectorStore,
+    open_store,
+)
+
+DIM = 64
+N = 3000
+PROV = Provenance(checkpoint_sha256="c0ffee", encoder_name="test-encoder", encoder_dim=DIM)
+
+
+def lifted_like(n: int, dim: int = DIM, seed: int = 0):
+    """Embeddings shaped like lifted ones: mixes of 1-3 of 60 "mask" vectors plus noise,
+    Gaussians in patches of ~10 sharing a mix; payload arrays; and 4 queries, each near one
+    mask (so that it has a few percent of clear matches)."""
+    rng = np.random.default_rng(seed)
+    unit = lambda a: a / np.linalg.norm(a, axis=-1, keepdims=True)  # noqa: E731
+    common = unit(rng.standard_normal(dim))
+    masks = unit(0.7 * common + 0.7 * unit(rng.standard_normal((60, dim))))
+    n_patch = n // 10
+    idx = rng.integers(0, 60, (n_patch, 3))
+    w = rng.dirichlet(np.ones(3), n_patch) * (rng.random((n_patch, 3)) < [1, 0.6, 0.3])
+    w[w.sum(1) == 0, 0] = 1
+    patch = rng.integers(0, n_patch, n)
+    X = np.einsum("nk,nkd->nd", w[patch], masks[idx[patch]]) + 0.05 * rng.standard_normal((n, dim))
+    X = unit(X).astype(np.float32)
+    Q = unit(masks[[3, 17, 29, 41]] + 0.8 * unit(rng.standard_normal((4, dim)))).astype(np.float32)
+    payload = dict(xyz=rng.uniform(-1, 1, (n, 3)).astype(np.float32), rgb=rng.random((n, 3)).astype(np.float32),
+                   weight_sum=rng.gamma(2, 1, n).astype(np.float32), n_obs=rng.integers(1, 50, n).astype(np.int32),
+                   level=rng.integers(0, 3, n).astype(np.int32))
+    return X, Q, payload
+
+
+@pytest.fixture(scope="module")
+def data():
+    return lifted_like(N)
+
+
+def exact(X, q, threshold=None, limit=None, mask=None):
+    s = X @ (q / np.linalg.norm(q))
+    ids = np.arange(len(X))
+    if mask is not None:
+        ids = ids[mask]
+    if threshold is not None:
+        ids = ids[s[ids] >= threshold]
+    ids = ids[np.argsort(-s[ids], kind="stable")]
+    return ids[:limit] if limit is not None else ids, s
+
+
+def make_config(kind: str, tmp: Path, **kw) -> StoreConfig:
+    if kind == "edge":
+        return StoreConfig(path=tmp / "store", progress=False, batch_size=512, **kw)
+    if kind == "remote-memory":
+        return StoreConfig(backend="remote", url=":memory:", progress=False, batch_size=1024, **kw)
+    return StoreConfig(backend="remote", path=tmp / "qdrant-local", progress=False, batch_size=512, **kw)
+
+
+@pytest.fixture(scope="module", params=["edge", "remote-memory"])
+def populated(request, data, tmp_path_factory):
+    X, Q, payload = data
+    tmp = tmp_path_factory.mktemp(request.param)
+    store = open_store(make_config(request.param, tmp), PROV)
+    store.populate(X, **payload)
+    yield request.param, store, tmp
+    store.close()
+
+
+def thresholds_for(X, Q, frac=0.03):
+    return [float(np.quantile(X @ q, 1 - frac)) for q in Q]
+
+
+# ----------------------------------------------------------------------------- shared behaviour
+
+
+def test_store_implements_protocol(populated):
+    _, store, _ = populated
+    assert isinstance(store, VectorStore)
+    assert store.count() == N
+
+
+def test_threshold_query_matches_exact_search(populated, data):
+    X, Q, _ = data
+    _, store, _ = populated
+    for q, t in zip(Q, thresholds_for(X, Q)):
+        (hits,) = store.search(q, threshold=t)
+        want, s = exact(X, q, threshold=t)
+        assert len(want) > 30
+        assert np.isin(want, hits.ids).mean() >= 0.98  # recall
+        assert np.all(hits.scores >= t)
+        assert np.all(np.diff(hits.scores) <= 0)  # best first
+        # cosine as numpy computes it, up to the IVF's bfloat16 residual rounding (2^-9 of |q.r|)
+        np.testing.assert_allclose(hits.scores, s[hits.ids], atol=2e-3)
+
+
+def test_limit_query_returns_the_top_k(populated, data):
+    X, Q, _ = data
+    _, store, _ = populated
+    for q in Q:
+        (hits,) = store.search(q * 3.0, limit=25)  # queries need not be unit length
+        want, _ = exact(X, q, limit=25)
+        assert len(hits) == 25
+        assert np.isin(want, hits.ids).mean() >= 0.96
+
+
+def test_threshold_and_limit_together(populated, data):
+    X, Q, _ = data
+    _, store, _ = populated
+    t = thresholds_for(X, Q)[0]
+    (hits,) = store.search(Q[0], threshold=t, limit=10)
+    want, _ = exact(X, Q[0], threshold=t, limit=10)
+    assert len(hits) == 10 and np.all(hits.scores >= t)
+    assert np.isin(want, hits.ids).mean() >= 0.9
+    (none,) = store.search(Q[0], threshold=0.999, limit=10)
+    assert len(none) == 0
+
+
+def test_several_queries_in_one_call_equal_single_calls(populated, data):
+    X, Q, _ = data
+    _, store, _ = populated
+    ts = thresholds_for(X, Q)
+    batch = store.search(Q, threshold=ts)
+    assert len(batch) == len(Q)
+    for q, t, b in zip(Q, ts, batch):
+        (single,) = store.search(q, threshold=t)
+        assert set(b.ids.tolist()) == set(single.ids.tolist())
+
+
+def test_payload_comes_back_with_the_hits(populated, data):
+    X, Q, payload = data
+    _, store, _ = populated
+    (hits,) = store.search(Q[1], limit=40, with_payload=True)
+    for k in ("xyz", "weight_sum"):
+        np.testing.assert_allclose(hits.payload[k], payload[k][hits.ids], rtol=1e-6)
+    np.testing.assert_allclose(hits.payload["rgb"], payload["rgb"][hits.ids], atol=0.5 / 255 + 1e-6)  # 8-bit
+    np.testing.assert_array_equal(hits.payload["n_obs"], payload["n_obs"][hits.ids])
+    np.testing.assert_array_equal(hits.payload["level"], payload["level"][hits.ids])
+    (fast,) = store.search(Q[1], limit=40)
+    assert fast.payload is None
+
+
+@pytest.mark.parametrize("filt", [StoreFilter(level=1), StoreFilter(level=[0, 2], min_n_obs=20),
+                                  StoreFilter(min_weight_sum=2.5)])
+def test_filters_match_exact_search_on_the_filtered_set(populated, data, filt):
+    X, Q, payload = data
+    _, store, _ = populated
+    mask = np.ones(N, bool)
+    if filt.level is not None:
+        mask &= np.isin(payload["level"], filt.levels())
+    if filt.min_n_obs is not None:
+        mask &= payload["n_obs"] >= filt.min_n_obs
+    if filt.min_weight_sum is not None:
+        mask &= payload["weight_sum"] >= filt.min_weight_sum
+    t = thresholds_for(X, Q)[2]
+    (hits,) = store.search(Q[2], threshold=t, filter=filt)
+    want, _ = exact(X, Q[2], threshold=t, mask=mask)
+    assert mask[hits.ids].all()
+    assert np.isin(want, hits.ids).mean() >= 0.98
+    (top,) = store.search(Q[2], limit=15, filter=filt)
+    want, _ = exact(X, Q[2], limit=15, mask=mask)
+    assert mask[top.ids].all() and np.isin(want, top.ids).mean() >= 0.9
+
+
+def test_retrieve_reads_payload_and_vectors_from_qdrant(populated, data):
+    X, _, payload = data
+    _, store, _ = populated
+    got = store.retrieve([5, 0, 2999], with_vectors=True)
+    np.testing.assert_array_equal(got["ids"], [5, 0, 2999])
+    np.testing.assert_allclose(got["xyz"], payload["xyz"][[5, 0, 2999]], rtol=1e-6)
+    # unit rows come back as stored: float16 by default (rounding 2^-11 relative)
+    np.testing.assert_allclose(got["vectors"], X[[5, 0, 2999]], atol=1e-3)
+    with pytest.raises(StoreError, match="not in the store"):
+        store.retrieve([N + 7])
+
+
+def test_bad_queries_are_refused(populated):
+    _, store, _ = populated
+    with pytest.raises(StoreError, match=f"expected \\[{DIM}\\]"):
+        store.search(np.ones(DIM + 1), limit=3)
+    with pytest.raises(StoreError, match="threshold, a limit, or both"):
+        store.search(np.ones(DIM))
+    with pytest.raises(StoreError, match="NaN"):
+        store.search(np.full(DIM, np.nan), limit=3)
+
+
+def test_populating_again_with_the_same_inputs_is_a_no_op(populated, data):
+    X, _, payload = data
+    _, store, _ = populated
+    store.populate(X, **payload)
+    assert store.count() == N
+
+
+@pytest.mark.parametrize("kind", ["edge", "remote-memory"])
+def test_bad_inputs_are_refused_at_populate(kind, tmp_path):
+    X, _, payload = lifted_like(600)
+    store = open_store(make_config(kind, tmp_path), PROV)
+    with pytest.raises(StoreError, match="shape"):
+        store.populate(X[:, :10], **payload)
+    bad = X.copy()
+    bad[123, 7] = np.nan
+    with pytest.raises(StoreError, match="Gaussian 123 contains NaN"):
+        store.populate(bad, **payload)
+    with pytest.raises(StoreError, match="xyz has shape"):
+        store.populate(X, **dict(payload, xyz=payload["xyz"][:10]))
+    with pytest.raises(StoreError, match="empty"):
+        store.search(X[0], limit=1)  # bad inputs are refused before anything is stored
+    store.populate(X, **payload)
+    assert store.count() == 600
+    other = lifted_like(600, seed=5)
+    with pytest.raises(StoreError, match="other embeddings"):
+        store.populate(other[0], **other[2])
+    store.populate(other[0], **other[2], overwrite=True)
+    (hits,) = store.search(other[1][0], limit=5)
+    np.testing.assert_array_equal(np.sort(hits.ids), np.sort(exact(other[0], other[1][0], limit=5)[0]))
+    store.close()
+
+
+@pytest.mark.parametrize("kind", ["edge", "remote"])
+def test_opening_with_another_checkpoint_or_encoder_is_an_error(kind, tmp_path):
+    X, _, payload = lifted_like(300)
+    cfg = make_config(kind, tmp_path)
+    store = open_store(cfg, PROV)
+    store.populate(X, **payload)
+    store.close()
+    with pytest.raises(StoreError, match="checkpoint_sha256: store has 'c0ffee', asked for 'beef'"):
+        open_store(cfg, Provenance("beef", PROV.encoder_name, DIM))
+    with pytest.raises(StoreError, match="encoder_name"):
+        open_store(cfg, Provenance(PROV.checkpoint_sha256, "ViT-L-14", DIM))
+    reopened = open_store(cfg, PROV)
+    assert reopened.count() == 300
+    reopened.close()
+
+
+@pytest.mark.parametrize("kind", ["edge", "remote-memory"])
+def test_opening_a_missing_store_for_queries_is_an_error(kind, tmp_path):
+    cfg = make_config(kind, tmp_path)
+    with pytest.raises(StoreError, match="populate (one|it) first"):
+        open_store(cfg, PROV, create=False)
+
+
+# ----------------------------------------------------------------------------- edge only
+
+
+def test_unreachable_server_fails_fast_with_a_clear_message():
+    cfg = StoreConfig(backend="remote", url="http://127.0.0.1:9", timeout_s=1, retries=2)
+    t = time.perf_counter()
+    with pytest.raises(StoreError, match="cannot reach Qdrant at http://127.0.0.1:9"):
+        open_store(cfg, PROV)
+    assert time.perf_counter() - t < 10
+
+
+def test_edge_store_folder_layout_and_reopen(tmp_path, data):
+    X, Q, payload = data
+    cfg = make_config("edge", tmp_path)
+    with open_store(cfg, PROV) as store:
+        store.populate(X[:1000], **{k: v[:1000] for k, v in payload.items()})
+        before = store.search(Q[0], limit=20)[0]
+    root = tmp_path / "store"
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["provenance"]["checkpoint_sha256"] == "c0ffee"
+    assert manifest["population"] == {**manifest["population"], "n_total": 1000, "done": 1000, "complete": True}
+    assert (root / "qdrant").is_dir() and (root / "ivf" / "meta.json").exists()
+    with open_store(cfg, PROV) as store:
+        after = store.search(Q[0], limit=20)[0]
+    np.testing.assert_array_equal(before.ids, after.ids)
+
+
+def test_edge_store_is_refused_while_open_elsewhere(tmp_path):
+    cfg = make_config("edge", tmp_path)
+    store = open_store(cfg, PROV)
+    with pytest.raises(StoreError, match="open in another process"):
+        open_store(cfg, PROV)
+    store.close()
+
+
+def test_ivf_index_is_rebuilt_from_qdrant_when_missing_or_damaged(tmp_path, data):
+    import shutil
+
+    X, Q, payload = data
+    cfg = make_config("edge", tmp_path)
+    with open_store(cfg, PROV) as store:
+        store.populate(X, **payload)
+        want = store.search(Q, limit=30)
+    shutil.rmtree(tmp_path / "store" / "ivf")
+    with open_store(cfg, PROV) as store:
+        got = store.search(Q, limit=30)
+    for a, b in zip(want, got):
+        assert np.isin(a.ids, b.ids).mean() >= 0.9
+    res = tmp_path / "store" / "ivf" / "residuals.npy"
+    with open(res, "r+b") as f:
+        f.truncate(res.stat().st_size // 2)
+    with open_store(cfg, PROV) as store, pytest.warns(UserWarning, match="rebuilding"):
+        got = store.search(Q, limit=30)
+    for a, b in zip(want, got):
+        assert np.isin(a.ids, b.ids).mean() >= 0.9
+
+
+def test_damaged_store_folder_is_an_error_not_empty_results(tmp_path, data):
+    import shutil
+
+    X, _, payload = data
+    cfg = make_config("edge", tmp_path)
+    with open_store(cfg, PROV) as store:
+        store.populate(X[:500], **{k: v[:500] for k, v in payload.items()})
+    root = tmp_path / "store"
+    for seg in (root / "qdrant" / "segments").iterdir():
+        shutil.copytree(seg, tmp_path / "backup" / seg.name)
+        shutil.rmtree(seg)
+    with pytest.raises(StoreError, match="holds 0 points but the manifest says 500.*damaged"):
+        open_store(cfg, PROV)
+    for seg in (tmp_path / "backup").iterdir():  # segment files cut short
+        for f in seg.rglob("*"):
+            if f.is_file() and f.stat().st_size:
+                with open(f, "r+b") as fh:
+                    fh.truncate(f.stat().st_size // 3)
+        shutil.copytree(seg, root / "qdrant" / "segments" / seg.name)
+    with pytest.raises(StoreError, match="damaged"):
+        open_store(cfg, PROV)
+    (root / "manifest.json").write_text("{not json")
+    with pytest.raises(StoreError, match="unreadable"):
+        open_store(cfg, PROV)
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "notes.txt").write_text("hello")
+    with pytest.raises(StoreError, match="no manifest.json"):
+        open_store(StoreConfig(path=stray), PROV)
+
+
+@pytest.mark.parametrize("index", ["exact", "hnsw"])
+def test_qdrant_side_indexes_answer_like_numpy(index, tmp_path):
+    X, Q, payload = lifted_like(800)
+    with open_store(make_config("edge", tmp_path, index=index, quantization="int8"), PROV) as store:
+        store.populate(X, **payload)
+        for q in Q:
+            t = float(np.quantile(X @ q, 0.97))
+            (hits,) = store.search(q, threshold=t, filter=StoreFilter(min_n_obs=10))
+            want, _ = exact(X, q, threshold=t, mask=payload["n_obs"] >= 10)
+            assert np.isin(want, hits.ids).mean() >= 0.95
+    with pytest.raises(StoreError, match="fixed when the store is made"):
+        open_store(make_config("edge", tmp_path, index="ivf" if index == "hnsw" else "hnsw"), PROV)
+
+
+def test_engine_settings_float16_on_disk_without_wal(tmp_path):
+    X, Q, payload = lifted_like(500)
+    cfg = make_config("edge", tmp_path, datatype="float16", on_disk=True, wal=False, index="exact")
+    with open_store(cfg, PROV) as store:
+        store.populate(X, **payload)
+        (hits,) = store.search(Q[0], limit=10)
+        np.testing.assert_array_equal(np.sort(hits.ids), np.sort(exact(X, Q[0], limit=10)[0]))
+        np.testing.assert_allclose(hits.scores, (X @ Q[0])[hits.ids], atol=2e-3)
+
+
+CHILD = textwrap.dedent("""
+    import sys, time, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_store import lifted_like, PROV, make_config
+    from lang_splat_vdb.store import open_store
+    from pathlib import Path
+    X, _, payload = lifted_like({n})
+    store = open_store(make_config("edge", Path({tmp!r}), wal={wal}), PROV)
+    class SlowShard:  # a slow engine, so that the parent can kill us mid-population
+        def __init__(self, shard):
+            self.shard = shard
+        def update(self, op):
+            self.shard.update(op)
+            time.sleep(0.03)
+        def __getattr__(self, name):
+            return getattr(self.shard, name)
+    store.shard = SlowShard(store.shard)
+    store.config.batch_size = 100
+    store.populate(X, **payload)
+    print("finished")
+""")
+
+
+@pytest.mark.parametrize("wal", [True, False])
+def test_population_resumes_after_a_kill_without_losing_or_duplicating_points(tmp_path, wal):
+    n = 4000
+    code = CHILD.format(tests=str(Path(__file__).parent), n=n, tmp=str(tmp_path), wal=wal)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    manifest = tmp_path / "store" / "manifest.json"
+    deadline = time.time() + 120
+    done = 0
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            done = (json.loads(manifest.read_text()).get("population") or {}).get("done", 0)
+        except (OSError, json.JSONDecodeError):
+            done = 0
+        if done >= 1000:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, f"child ended before it could be killed: {proc.communicate()}"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate()  # reaps it and closes its pipes
+    killed_at = json.loads(manifest.read_text())["population"]
+    assert not killed_at["complete"] and 1000 <= killed_at["done"] < n
+
+    X, Q, payload = lifted_like(n)
+    store = open_store(make_config("edge", tmp_path, wal=wal), PROV)
+    assert store.count() >= killed_at["done"]  # nothing acknowledged was lost
+    store.populate(X, **payload)
+    assert store.count() == n
+    ids, offset = [], None
+    import qdrant_edge as qe
+
+    while True:
+        recs, offset = store.shard.scroll(qe.ScrollRequest(offset=offset, limit=1000, with_vector=False))
+        ids += [int(r.id) for r in recs]
+        if offset is None:
+            break
+    assert sorted(ids) == list(range(n))  # every Gaussian once
+    got = store.retrieve(np.arange(0, n, 7), with_vectors=True)
+    np.testing.assert_allclose(got["vectors"], X[::7], atol=1e-3)  # float16 storage
+    np.testing.assert_allclose(got["xyz"], payload["xyz"][::7])
+    (hits,) = store.search(Q[0], limit=10)
+    assert np.isin(exact(X, Q[0], limit=10)[0], hits.ids).mean() >= 0.9
+    store.close()
+
+
+def test_hits_is_a_plain_container():
+    h = Hits(np.array([3, 1]), np.array([0.5, 0.2], np.float32))
+    assert len(h) == 2 and h.payload is None
