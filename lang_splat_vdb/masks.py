@@ -1,0 +1,609 @@
+"""Stage 3, masks: one or more label maps per training image.
+
+Two mask generators, chosen by config:
+
+- `SAMMasksConfig` -> `SAMMaskGenerator`: Segment Anything's automatic mask generation
+  (a grid of point prompts per image crop, filtered by predicted IoU and stability,
+  de-duplicated by box NMS) from a checkpoint the user names, with LangSplat's settings as
+  defaults. SAM answers each point with three masks; LangSplat keeps them apart as three
+  levels (subpart, part, whole). Levels here: "default" pools all three answers as stock
+  SAM does; "subpart", "part", "whole" keep one answer each.
+- `FelzenszwalbMasksConfig` -> `FelzenszwalbMaskGenerator`: scikit-image's graph-based
+  segmentation, no weights, for machines without a SAM checkpoint and for tests. Its levels
+  are the same segmentation at coarser or finer scales.
+
+Both return `Masks`: every mask of every level as a full-image boolean array (the encoder
+crops the object from the whole mask), plus one label map per level, where overlapping
+masks are resolved by `label_map_from_masks` (smaller masks on top; its docstring says why).
+
+Images are numpy arrays [H, W, 3] uint8 RGB, as read from disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Dict, List, Literal, Optional, Protocol, Sequence, Tuple, Type, Union
+
+import numpy as np
+import torch
+import tyro
+from nerfstudio.configs.base_config import InstantiateConfig
+
+# SAM's three answers to one point prompt, in the order of its mask tokens, named as LangSplat
+# names them (its "s", "m", "l" masks): SAM learnt them as nested guesses, answer 0 usually
+# the smallest region (subpart) and 2 the largest (whole object).
+SAM_ANSWER_LEVELS: Dict[str, Tuple[int, ...]] = {
+    "default": (0, 1, 2),
+    "subpart": (0,),
+    "part": (1,),
+    "whole": (2,),
+}
+LEVEL_NAMES = tuple(SAM_ANSWER_LEVELS)
+
+SAM_CHECKPOINT_URLS = {
+    "vit_h": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth",
+    "vit_l": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_l_0b3195.pth",
+    "vit_b": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_b_01ec64.pth",
+}
+
+
+@dataclass
+class Masks:
+    """The masks of one image.
+
+    segmentations: [M, H, W] bool, each mask whole (overlaps included).
+    scores: [M] float32, the generator's confidence (SAM: predicted IoU; fallback: 1).
+    label_maps: [L, H, W] int32, per level the index (into segmentations) of the mask that
+        owns each pixel, -1 where no mask of that level covers it. Every mask owns at least
+        one pixel in some level; masks hidden everywhere are dropped.
+    levels: [L] level names, e.g. ("default",) or ("whole", "part", "subpart").
+    """
+
+    segmentations: torch.Tensor
+    scores: torch.Tensor
+    label_maps: torch.Tensor
+    levels: Tuple[str, ...]
+
+    def __len__(self) -> int:
+        return int(self.segmentations.shape[0])
+
+
+class MaskGenerator(Protocol):
+    """What the 2D-semantics stage needs from a mask generator."""
+
+    levels: Tuple[str, ...]
+
+    def __call__(self, image: np.ndarray) -> Masks:
+        """image [H, W, 3] uint8 RGB -> Masks."""
+
+    def settings(self) -> dict:
+        """JSON-able identity of everything that decides the masks (for cache keys)."""
+
+
+def label_map_from_masks(segmentations: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+    """Resolve overlapping masks into one label map: smaller masks on top.
+
+    segmentations: [M, H, W] bool; scores: [M]. Returns [H, W] int64: the index of the
+    smallest mask covering each pixel, -1 where none does. Ties in area go to the higher
+    score, then to the lower index, so the result depends only on the inputs.
+
+    Why area and not score: SAM's masks nest (a mug on a table, a label on the mug). With
+    the smallest mask on top every pixel carries the most specific object that covers it,
+    and a small object keeps its own pixels instead of vanishing under a larger mask that
+    scored higher; the large mask still owns the rest of its area. Predicted IoUs are also
+    close together and noisy (most masks pass a 0.7 threshold by a few hundredths), so
+    ordering by them would let noise decide which object a pixel belongs to.
+    """
+    m = int(segmentations.shape[0])
+    label = torch.full(segmentations.shape[1:], -1, dtype=torch.int64, device=segmentations.device)
+    if m == 0:
+        return label
+    areas = segmentations.flatten(1).sum(1).cpu().numpy()
+    sc = scores.detach().float().cpu().numpy()
+    # Paint bottom to top: largest first; among equal areas lower score first, and among
+    # equal scores higher index first, so the lowest index ends on top.
+    order = np.lexsort((-np.arange(m), sc, -areas))
+    for i in order.tolist():
+        label[segmentations[i]] = i
+    return label
+
+
+def assemble_masks(
+    segmentations: torch.Tensor,
+    scores: torch.Tensor,
+    members: torch.Tensor,
+    levels: Sequence[str],
+) -> Masks:
+    """Label maps per level, and drop masks that own no pixel in any level.
+
+    segmentations: [M, H, W] bool; scores: [M]; members: [M, L] bool, whether mask m is one
+    of level l's masks (a mask may belong to several levels, e.g. "default" and "whole").
+    """
+    m, h, w = segmentations.shape
+    device = segmentations.device
+    label_maps = torch.full((len(levels), h, w), -1, dtype=torch.int64, device=device)
+    for lvl in range(len(levels)):
+        idx = torch.nonzero(members[:, lvl].to(device), as_tuple=False).flatten()
+        if idx.numel():
+            local = label_map_from_masks(segmentations[idx], scores[idx])
+            label_maps[lvl] = torch.where(local >= 0, idx[local.clamp(min=0)], local)
+    visible = torch.zeros(m + 1, dtype=torch.bool, device=device)
+    visible[label_maps.flatten() + 1] = True
+    keep = torch.nonzero(visible[1:], as_tuple=False).flatten()
+    remap = torch.full((m + 1,), -1, dtype=torch.int64, device=device)
+    remap[keep + 1] = torch.arange(keep.numel(), device=device)
+    return Masks(
+        segmentations=segmentations[keep],
+        scores=scores[keep.to(scores.device)].float(),
+        label_maps=remap[label_maps + 1].to(torch.int32),
+        levels=tuple(levels),
+    )
+
+
+def _check_levels(levels: Sequence[str]) -> Tuple[str, ...]:
+    levels = tuple(levels)
+    bad = [lv for lv in levels if lv not in LEVEL_NAMES]
+    if not levels or bad or len(set(levels)) != len(levels):
+        raise ValueError(
+            f"mask levels {levels!r} are not valid: give one or more distinct names from "
+            f"{LEVEL_NAMES}, e.g. ('default',) or ('whole', 'part', 'subpart')."
+        )
+    return levels
+
+
+def resolve_device(device: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu; anything else as torch names it."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def file_fingerprint(path: Path) -> str:
+    """Identity of a checkpoint file for caches, without reading gigabytes.
+
+    Name, size and the first and last MiB: a different file of the same name (another
+    model type, a truncated download) changes it.
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    h = hashlib.sha256(f"{path.name}:{size}".encode())
+    with open(path, "rb") as f:
+        h.update(f.read(1 << 20))
+        if size > (1 << 21):
+            f.seek(-(1 << 20), os.SEEK_END)
+            h.update(f.read(1 << 20))
+    return f"{path.name}:{size}:{h.hexdigest()[:16]}"
+
+
+# --------------------------------------------------------------------------------------------
+# SAM
+
+
+def load_sam(model_type: str, checkpoint: Optional[Path], random_init: bool = False):
+    """Build segment-anything's model and load a checkpoint, with errors that say what to do.
+
+    random_init=True (tests, benchmarks: same compute, meaningless masks) skips the weights.
+    """
+    from segment_anything import sam_model_registry
+
+    if model_type not in SAM_CHECKPOINT_URLS:
+        raise ValueError(f"SAM model type {model_type!r} is unknown: use one of {sorted(SAM_CHECKPOINT_URLS)}.")
+    url = SAM_CHECKPOINT_URLS[model_type]
+    if checkpoint is None:
+        if random_init:
+            return sam_model_registry[model_type](checkpoint=None)
+        raise ValueError(
+            f"SAM needs a checkpoint: download the {model_type} weights from {url} and pass "
+            "its path (--masks.checkpoint PATH), or choose the weight-free fallback segmenter "
+            "(FelzenszwalbMasksConfig) explicitly."
+        )
+    path = Path(checkpoint).expanduser()
+    if not path.is_file():
+        raise ValueError(
+            f"SAM checkpoint {path} does not exist. Download the {model_type} weights from "
+            f"{url} (or pick the model type of the file you have: {sorted(SAM_CHECKPOINT_URLS)})."
+        )
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # unpickling errors come in many types
+        raise ValueError(
+            f"{path} is not a SAM checkpoint: torch.load failed ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''}). Download the {model_type} weights from {url}."
+        ) from e
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a SAM checkpoint (holds a {type(state).__name__}, not a state dict). Download the {model_type} weights from {url}.")
+    sam = sam_model_registry[model_type](checkpoint=None)
+    expected = sam.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong_shape = sorted(k for k in set(state) & set(expected) if getattr(state[k], "shape", None) != expected[k].shape)
+    if missing or unexpected or wrong_shape:
+        what = "; ".join(
+            f"{len(keys)} {label} (e.g. {keys[0]})"
+            for keys, label in ((missing, "weights missing"), (unexpected, "unknown weights"), (wrong_shape, "of the wrong shape"))
+            if keys
+        )
+        raise ValueError(
+            f"{path} is not a SAM {model_type} checkpoint: {what}. Check --masks.model-type "
+            f"against the file (vit_h, vit_l, vit_b), or download the {model_type} weights from {url}."
+        )
+    sam.load_state_dict(state)
+    return sam
+
+
+@dataclass
+class SAMMasksConfig(InstantiateConfig):
+    """Segment Anything automatic masks. Defaults as LangSplat's preprocessing uses them."""
+
+    _target: Type = field(default_factory=lambda: SAMMaskGenerator)
+    model_type: Literal["vit_h", "vit_l", "vit_b"] = "vit_h"
+    """SAM backbone; must match the checkpoint."""
+    checkpoint: Optional[Path] = None
+    """Path of the SAM checkpoint (e.g. sam_vit_h_4b8939.pth); required unless random_init."""
+    random_init: bool = False
+    """Random weights instead of a checkpoint: same compute, meaningless masks. Tests and benchmarks only."""
+    levels: Tuple[str, ...] = ("default",)
+    """Label maps to make: 'default' (all of SAM's answers pooled) and/or 'whole', 'part', 'subpart'."""
+    points_per_side: int = 32
+    points_per_batch: Optional[int] = None
+    """Point prompts decoded together; None = 256 on GPU, 32 on CPU (memory ~ batch x 3 x image size)."""
+    pred_iou_thresh: float = 0.7
+    stability_score_thresh: float = 0.85
+    stability_score_offset: float = 1.0
+    box_nms_thresh: float = 0.7
+    crop_n_layers: int = 1
+    crop_nms_thresh: float = 0.7
+    crop_overlap_ratio: float = 512 / 1500
+    crop_n_points_downscale_factor: int = 1
+    min_mask_region_area: int = 100
+    """Holes and islands smaller than this (pixels) are removed from each mask."""
+    device: str = "auto"
+    image_encoder_bf16: bool = False
+    """Run SAM's image encoder under bfloat16 autocast on CUDA (faster; masks may differ slightly)."""
+
+    def settings(self) -> dict:
+        """What decides the masks, for cache keys (not device or batch size)."""
+        if self.checkpoint is not None:
+            weights = file_fingerprint(Path(self.checkpoint).expanduser()) if Path(self.checkpoint).expanduser().is_file() else str(self.checkpoint)
+        else:
+            weights = "random-init" if self.random_init else None
+        return {
+            "generator": "sam",
+            "model_type": self.model_type,
+            "weights": weights,
+            "levels": list(_check_levels(self.levels)),
+            "points_per_side": self.points_per_side,
+            "pred_iou_thresh": self.pred_iou_thresh,
+            "stability_score_thresh": self.stability_score_thresh,
+            "stability_score_offset": self.stability_score_offset,
+            "box_nms_thresh": self.box_nms_thresh,
+            "crop_n_layers": self.crop_n_layers,
+            "crop_nms_thresh": self.crop_nms_thresh,
+            "crop_overlap_ratio": self.crop_overlap_ratio,
+            "crop_n_points_downscale_factor": self.crop_n_points_downscale_factor,
+            "min_mask_region_area": self.min_mask_region_area,
+            "image_encoder_bf16": self.image_encoder_bf16,
+        }
+
+
+class SAMMaskGenerator:
+    """SAM automatic masks, with SAM's three answers per point kept apart as levels.
+
+    The same steps as segment-anything's SamAutomaticMaskGenerator (crops, point grid,
+    IoU and stability filters, crop-edge filter, box NMS per crop, NMS across crops
+    preferring smaller crops, small-region clean-up), written so that the masks stay boolean
+    tensors on the device and candidates are kept as SAM's 256x256 low-resolution logits
+    until NMS has chosen the survivors: full-resolution masks are made only for those.
+    """
+
+    def __init__(self, config: SAMMasksConfig, model=None):
+        """model: an already built segment_anything `Sam` (or a compatible one, e.g.
+        MobileSAM's) to use instead of loading config.model_type / config.checkpoint."""
+        from segment_anything import SamPredictor
+        from segment_anything.utils.amg import build_all_layer_point_grids
+
+        self.config = config
+        self.levels = _check_levels(config.levels)
+        self.device = resolve_device(config.device)
+        self._injected = None if model is None else type(model).__name__
+        sam = model if model is not None else load_sam(config.model_type, config.checkpoint, config.random_init)
+        sam.to(self.device).eval()
+        self.predictor = SamPredictor(sam)
+        self.points_per_batch = config.points_per_batch or (256 if self.device.type == "cuda" else 32)
+        self.point_grids = build_all_layer_point_grids(
+            config.points_per_side, config.crop_n_layers, config.crop_n_points_downscale_factor
+        )
+
+    def settings(self) -> dict:
+        out = self.config.settings()
+        if self._injected:
+            out.update(model_type=None, weights=f"injected {self._injected} (not identified: do not share caches)")
+        return out
+
+    @torch.no_grad()
+    def __call__(self, image: np.ndarray) -> Masks:
+        from segment_anything.utils.amg import generate_crop_boxes
+
+        image = _check_image(image)
+        h, w = image.shape[:2]
+        crop_boxes, layer_idxs = generate_crop_boxes((h, w), self.config.crop_n_layers, self.config.crop_overlap_ratio)
+        crops: List[dict] = []
+        for crop_id, (box, layer) in enumerate(zip(crop_boxes, layer_idxs)):
+            crops.append(self._crop_candidates(image, box, layer, crop_id))
+        cand = {k: torch.cat([c[k] for c in crops]) for k in crops[0] if k not in ("input_size", "crop_size", "box")}
+        if len(crop_boxes) > 1 and cand["boxes"].shape[0]:
+            cand = self._nms_across_crops(cand, crop_boxes)
+        segs = self._full_masks(cand, crops, h, w)
+        if self.config.min_mask_region_area > 0 and segs.shape[0]:
+            segs, cand = self._remove_small_regions(segs, cand)
+        return assemble_masks(segs, cand["iou"].float(), cand["members"], self.levels)
+
+    def _set_image(self, crop: np.ndarray) -> None:
+        use_bf16 = self.config.image_encoder_bf16 and self.device.type == "cuda"
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+            self.predictor.set_image(crop)
+        # The mask decoder runs in float32 (its post-processing thresholds logits at 0).
+        self.predictor.features = self.predictor.features.float()
+
+    def _crop_candidates(self, image: np.ndarray, box: List[int], layer: int, crop_id: int) -> dict:
+        """Masks of one crop that pass the filters and the per-crop NMS, as low-res logits."""
+        from segment_anything.utils.amg import (
+            batched_mask_to_box,
+            calculate_stability_score,
+            is_box_near_crop_edge,
+            uncrop_boxes_xyxy,
+        )
+        from torchvision.ops.boxes import batched_nms
+
+        cfg = self.config
+        x0, y0, x1, y1 = box
+        crop = np.ascontiguousarray(image[y0:y1, x0:x1])
+        ch, cw = crop.shape[:2]
+        self._set_image(crop)
+        thr = self.predictor.model.mask_threshold
+        points = self.point_grids[layer] * np.array([[cw, ch]])
+        parts: Dict[str, List[torch.Tensor]] = {k: [] for k in ("boxes", "iou", "answer", "lowres")}
+        for start in range(0, len(points), self.points_per_batch):
+            pts = points[start : start + self.points_per_batch]
+            coords = torch.as_tensor(
+                self.predictor.transform.apply_coords(pts, (ch, cw)), dtype=torch.float32, device=self.device
+            )[:, None, :]
+            labels = torch.ones(coords.shape[0], 1, dtype=torch.int, device=self.device)
+            logits, iou, lowres = self.predictor.predict_torch(coords, labels, multimask_output=True, return_logits=True)
+            n_ans = logits.shape[1]
+            logits, iou, lowres = logits.flatten(0, 1), iou.flatten(0, 1), lowres.flatten(0, 1)
+            answer = torch.arange(n_ans, device=self.device).repeat(coords.shape[0])
+            keep = iou > cfg.pred_iou_thresh if cfg.pred_iou_thresh > 0 else torch.ones_like(iou, dtype=torch.bool)
+            logits, iou, lowres, answer = logits[keep], iou[keep], lowres[keep], answer[keep]
+            stab = calculate_stability_score(logits, thr, cfg.stability_score_offset)
+            binary = logits > thr
+            keep = binary.flatten(1).any(1)
+            if cfg.stability_score_thresh > 0:
+                keep &= stab >= cfg.stability_score_thresh
+            binary, iou, lowres, answer = binary[keep], iou[keep], lowres[keep], answer[keep]
+            boxes = batched_mask_to_box(binary)
+            keep = ~is_box_near_crop_edge(boxes, box, [0, 0, image.shape[1], image.shape[0]])
+            parts["boxes"].append(uncrop_boxes_xyxy(boxes[keep], box).float())
+            parts["iou"].append(iou[keep])
+            parts["answer"].append(answer[keep])
+            parts["lowres"].append(lowres[keep])
+            del logits, binary
+        cand = {k: torch.cat(v) for k, v in parts.items()}
+        n = cand["iou"].shape[0]
+        members = torch.zeros(n, len(self.levels), dtype=torch.bool, device=self.device)
+        for lvl, name in enumerate(self.levels):
+            sel = torch.nonzero(torch.isin(cand["answer"], torch.tensor(SAM_ANSWER_LEVELS[name], device=self.device))).flatten()
+            if sel.numel():
+                kept = batched_nms(cand["boxes"][sel], cand["iou"][sel], torch.zeros_like(sel), cfg.box_nms_thresh)
+                members[sel[kept], lvl] = True
+        any_level = members.any(1)
+        cand = {k: v[any_level] for k, v in cand.items()}
+        cand["members"] = members[any_level]
+        cand["crop_id"] = torch.full((cand["iou"].shape[0],), crop_id, dtype=torch.int64, device=self.device)
+        cand["crop_area"] = torch.full((cand["iou"].shape[0],), float(cw * ch), device=self.device)
+        input_size = self.predictor.input_size
+        self.predictor.reset_image()
+        return {**cand, "input_size": input_size, "crop_size": (ch, cw), "box": box}
+
+    def _nms_across_crops(self, cand: dict, crop_boxes) -> dict:
+        """Duplicates between crops: keep the mask from the smaller crop (it saw more detail)."""
+        from torchvision.ops.boxes import batched_nms
+
+        # Rank of crop size (0 = whole image) dominates; predicted IoU only breaks ties so the
+        # choice between two masks of the same crop is deterministic.
+        areas = cand["crop_area"]
+        distinct = torch.unique(areas)  # ascending
+        rank = (distinct.numel() - 1 - torch.searchsorted(distinct, areas)).float()
+        priority = 2 * rank + cand["iou"].clamp(0, 1)
+        members = cand["members"].clone()
+        for lvl in range(members.shape[1]):
+            sel = torch.nonzero(members[:, lvl]).flatten()
+            members[:, lvl] = False
+            if sel.numel():
+                kept = batched_nms(cand["boxes"][sel], priority[sel], torch.zeros_like(sel), self.config.crop_nms_thresh)
+                members[sel[kept], lvl] = True
+        keep = members.any(1)
+        out = {k: v[keep] for k, v in cand.items()}
+        out["members"] = members[keep]
+        return out
+
+    def _full_masks(self, cand: dict, crops: List[dict], h: int, w: int) -> torch.Tensor:
+        """[M, H, W] bool from the survivors' low-res logits, each placed back in its crop."""
+        model = self.predictor.model
+        segs = torch.zeros(cand["iou"].shape[0], h, w, dtype=torch.bool, device=self.device)
+        for crop_id, crop in enumerate(crops):
+            idx = torch.nonzero(cand["crop_id"] == crop_id).flatten()
+            x0, y0, x1, y1 = crop["box"]
+            for start in range(0, idx.numel(), self.points_per_batch):
+                sub = idx[start : start + self.points_per_batch]
+                logits = model.postprocess_masks(cand["lowres"][sub][:, None], crop["input_size"], crop["crop_size"])[:, 0]
+                segs[sub, y0:y1, x0:x1] = logits > model.mask_threshold
+        return segs
+
+    def _remove_small_regions(self, segs: torch.Tensor, cand: dict):
+        """Fill small holes and drop small islands per mask, then NMS again (as stock SAM)."""
+        from segment_anything.utils.amg import batched_mask_to_box
+        from torchvision.ops.boxes import batched_nms
+
+        area = self.config.min_mask_region_area
+        segs_cpu = segs.cpu().numpy()
+
+        def clean(i: int):
+            return (i, *clean_small_regions(segs_cpu[i], area))
+
+        changed = np.zeros(len(segs_cpu), dtype=bool)
+        with ThreadPoolExecutor(max_workers=max(1, min(8, torch.get_num_threads()))) as pool:
+            for i, cleaned, ch in pool.map(clean, range(len(segs_cpu))):
+                if ch:
+                    segs_cpu[i] = cleaned
+                    changed[i] = True
+        if changed.any():
+            idx = torch.as_tensor(np.nonzero(changed)[0], device=self.device)
+            segs[idx] = torch.as_tensor(segs_cpu[changed], device=self.device)
+        keep_nonempty = segs.flatten(1).any(1)
+        new_boxes = batched_mask_to_box(segs).float()
+        # Unchanged masks first (as stock SAM); predicted IoU breaks ties deterministically.
+        priority = 2 * torch.as_tensor(~changed, device=self.device).float() + cand["iou"].clamp(0, 1)
+        thresh = max(self.config.box_nms_thresh, self.config.crop_nms_thresh)
+        members = cand["members"] & keep_nonempty[:, None]
+        for lvl in range(members.shape[1]):
+            sel = torch.nonzero(members[:, lvl]).flatten()
+            members[:, lvl] = False
+            if sel.numel():
+                kept = batched_nms(new_boxes[sel], priority[sel], torch.zeros_like(sel), thresh)
+                members[sel[kept], lvl] = True
+        keep = members.any(1)
+        out = {k: v[keep] for k, v in cand.items()}
+        out["members"] = members[keep]
+        return segs[keep], out
+
+
+def clean_small_regions(mask: np.ndarray, min_area: int) -> Tuple[np.ndarray, bool]:
+    """Fill holes and drop islands smaller than min_area pixels (8-connected), as stock SAM.
+
+    mask: [H, W] bool. Returns (mask, changed). Islands are removed unless all are small,
+    then the largest stays. Works on the mask's box plus a one-pixel margin: a background
+    region that reaches the margin is part of the background around the mask, never a
+    hole; regions at the image border are judged as in the full image.
+    """
+    import cv2
+
+    ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
+    if ys.size == 0:
+        return mask, False
+    h, w = mask.shape
+    ya, yb, xa, xb = max(ys[0] - 1, 0), min(ys[-1] + 2, h), max(xs[0] - 1, 0), min(xs[-1] + 2, w)
+    win = mask[ya:yb, xa:xb]
+    changed = False
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~win).astype(np.uint8), connectivity=8)
+    outside = set()
+    if ya > 0:
+        outside.update(np.unique(lab[0]).tolist())
+    if yb < h:
+        outside.update(np.unique(lab[-1]).tolist())
+    if xa > 0:
+        outside.update(np.unique(lab[:, 0]).tolist())
+    if xb < w:
+        outside.update(np.unique(lab[:, -1]).tolist())
+    holes = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] < min_area and i not in outside]
+    if holes:
+        win = win | np.isin(lab, holes)
+        changed = True
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(win.astype(np.uint8), connectivity=8)
+    sizes = stats[1:, cv2.CC_STAT_AREA]
+    if (sizes < min_area).any():
+        keep = [i + 1 for i in np.nonzero(sizes >= min_area)[0]] or [int(np.argmax(sizes)) + 1]
+        win = np.isin(lab, keep)
+        changed = True
+    if not changed:
+        return mask, False
+    out = mask.copy()
+    out[ya:yb, xa:xb] = win
+    return out, True
+
+
+# --------------------------------------------------------------------------------------------
+# Weight-free fallback
+
+
+@dataclass
+class FelzenszwalbMasksConfig(InstantiateConfig):
+    """scikit-image's Felzenszwalb segmentation: no weights, regions instead of objects.
+
+    Each level is a partition of the image; coarser levels use a larger scale
+    (whole = 4 x scale, part = scale, subpart = scale / 4, default = scale).
+    """
+
+    _target: Type = field(default_factory=lambda: FelzenszwalbMaskGenerator)
+    levels: Tuple[str, ...] = ("default",)
+    scale: float = 300.0
+    """Felzenszwalb's scale: higher means larger regions."""
+    sigma: float = 0.8
+    """Gaussian smoothing (pixels) before segmenting."""
+    min_area_fraction: float = 0.002
+    """Smallest region, as a fraction of the image area (merged into a neighbour below it)."""
+
+    def settings(self) -> dict:
+        return {
+            "generator": "felzenszwalb",
+            "levels": list(_check_levels(self.levels)),
+            "scale": self.scale,
+            "sigma": self.sigma,
+            "min_area_fraction": self.min_area_fraction,
+        }
+
+
+_FELZENSZWALB_LEVEL_SCALE = {"default": 1.0, "whole": 4.0, "part": 1.0, "subpart": 0.25}
+
+
+class FelzenszwalbMaskGenerator:
+    """Fallback segmenter: every region of a Felzenszwalb partition is a mask (score 1)."""
+
+    def __init__(self, config: FelzenszwalbMasksConfig):
+        self.config = config
+        self.levels = _check_levels(config.levels)
+
+    def settings(self) -> dict:
+        return self.config.settings()
+
+    def __call__(self, image: np.ndarray) -> Masks:
+        from skimage.segmentation import felzenszwalb
+
+        image = _check_image(image)
+        h, w = image.shape[:2]
+        min_size = max(1, int(round(self.config.min_area_fraction * h * w)))
+        segs, members = [], []
+        for lvl, name in enumerate(self.levels):
+            regions = felzenszwalb(
+                image, scale=self.config.scale * _FELZENSZWALB_LEVEL_SCALE[name], sigma=self.config.sigma, min_size=min_size
+            )
+            regions = torch.as_tensor(regions.astype(np.int64))
+            ids = torch.unique(regions)
+            segs.append(regions[None] == ids[:, None, None])
+            mem = torch.zeros(ids.numel(), len(self.levels), dtype=torch.bool)
+            mem[:, lvl] = True
+            members.append(mem)
+        segmentations = torch.cat(segs)
+        return assemble_masks(segmentations, torch.ones(segmentations.shape[0]), torch.cat(members), self.levels)
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(
+            f"expected an RGB image as a [H, W, 3] uint8 array, got shape {image.shape} and dtype "
+            f"{image.dtype}; convert it first (e.g. PIL.Image.open(path).convert('RGB'))."
+        )
+    return np.ascontiguousarray(image)
+
+
+# The config type of a mask generator, for fields that choose one: on the command line
+# `masks:sam ...` or `masks:felzenszwalb ...`.
+MasksConfig = Union[
+    Annotated[SAMMasksConfig, tyro.conf.subcommand("sam")],
+    Annotated[FelzenszwalbMasksConfig, tyro.conf.subcommand("felzenszwalb")],
+]

@@ -1,0 +1,174 @@
+"""2D semantics stage: label maps + embeddings per image, cached, resumable, with meaning."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from lang_splat_vdb.encode import tiny_clip_config
+from lang_splat_vdb.masks import FelzenszwalbMasksConfig, Masks
+from lang_splat_vdb.semantics2d import ImageSemantics, Semantics2D, Semantics2DConfig, image_hash, semantics2d
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config(cache_dir, **encoder):
+    return Semantics2DConfig(masks=FelzenszwalbMasksConfig(scale=200), encoder=tiny_clip_config(device="cpu", **encoder), cache_dir=cache_dir)
+
+
+def photo(name, size=(64, 48)):
+    import skimage.data
+
+    im = np.asarray(getattr(skimage.data, name)())
+    if im.ndim == 2:
+        im = np.stack([im] * 3, -1)
+    return np.asarray(Image.fromarray(im[..., :3]).resize(size, Image.BILINEAR))
+
+
+def write_images(folder: Path, n: int, shift: int = 0) -> list:
+    folder.mkdir(parents=True, exist_ok=True)
+    names = ["chelsea", "astronaut", "coffee", "rocket", "coins", "camera", "moon", "immunohistochemistry"]
+    paths = []
+    for i in range(n):
+        p = folder / f"frame_{i:05d}.png"
+        img = photo(names[i % len(names)])
+        img = np.roll(img, 3 * i + shift, axis=1)  # distinct pixels per frame
+        Image.fromarray(img).save(p)
+        paths.append(p)
+    return paths
+
+
+def test_entries_have_label_maps_embeddings_and_model(tmp_path):
+    paths = write_images(tmp_path / "images", 3)
+    summary = semantics2d(paths, config(tmp_path / "cache"), progress=False)
+    assert summary.computed == [str(p) for p in paths] and not summary.cached and not summary.unreadable
+    for p in paths:
+        sem = summary.load(p)
+        assert sem.label_maps.shape == (1, 48, 64) and sem.label_maps.dtype == np.int32
+        m = sem.embeddings.shape[0]
+        assert m > 0 and sem.embeddings.shape == (m, 64) and sem.embed_dim == 64
+        assert sem.model_name == "LSVDB-Tiny" and sem.levels == ("default",)
+        np.testing.assert_allclose(np.linalg.norm(sem.embeddings, axis=1), 1.0, atol=1e-5)
+        assert sem.label_maps.min() >= -1 and sem.label_maps.max() == m - 1
+        assert sem.image_hash == image_hash(np.asarray(Image.open(p).convert("RGB")))
+    assert (summary.root / "settings.json").exists()
+
+
+def test_rerun_uses_cache_without_building_models(tmp_path):
+    paths = write_images(tmp_path / "images", 3)
+    cfg = config(tmp_path / "cache")
+    first = cfg.setup().run(paths)
+    stage = cfg.setup()
+    second = stage.run(paths + write_images(tmp_path / "more", 1, shift=1))
+    assert second.cached == [str(p) for p in paths] and len(second.computed) == 1
+    again = cfg.setup()
+    third = again.run(paths)
+    assert len(third.cached) == 3 and not third.computed
+    assert again._generator is None and again._encoder is None  # nothing loaded for a cached run
+    np.testing.assert_array_equal(first.load(paths[0]).embeddings, third.load(paths[0]).embeddings)
+    # Same pixels under another name: the same entry.
+    copy = tmp_path / "renamed.png"
+    copy.write_bytes(paths[1].read_bytes())
+    assert again.run([copy]).cached == [str(copy)]
+
+
+def test_settings_that_change_embeddings_change_the_cache_folder(tmp_path):
+    a = config(tmp_path).setup().root
+    assert a == config(tmp_path, batch_size=3).setup().root
+    assert a != config(tmp_path, crop="box").setup().root
+    levels = Semantics2DConfig(masks=FelzenszwalbMasksConfig(levels=("whole", "part")), encoder=tiny_clip_config(), cache_dir=tmp_path)
+    assert a != levels.setup().root
+
+
+def test_unreadable_image_is_skipped_with_warning_and_counted(tmp_path):
+    paths = write_images(tmp_path / "images", 2)
+    broken = tmp_path / "images" / "broken.png"
+    broken.write_bytes(b"not a png")
+    with pytest.warns(UserWarning, match="skipping unreadable image .*broken.png"):
+        summary = config(tmp_path / "cache").setup().run([paths[0], broken, paths[1]])
+    assert list(summary.unreadable) == [str(broken)]
+    assert summary.computed == [str(paths[0]), str(paths[1])]
+    assert "1 unreadable" in str(summary)
+
+
+class NoMasks:
+    """A mask generator that finds nothing (a blank wall)."""
+
+    levels = ("default",)
+
+    def settings(self):
+        return {"generator": "none"}
+
+    def __call__(self, image):
+        h, w = image.shape[:2]
+        return Masks(torch.zeros(0, h, w, dtype=torch.bool), torch.zeros(0), torch.full((1, h, w), -1, dtype=torch.int32), self.levels)
+
+
+def test_image_without_masks_is_recorded_not_an_error(tmp_path):
+    paths = write_images(tmp_path / "images", 1)
+    cfg = config(tmp_path / "cache")
+    summary = Semantics2D(cfg, generator=NoMasks()).run(paths)
+    assert summary.no_masks == [str(paths[0])]
+    sem = summary.load(paths[0])
+    assert sem.no_masks and sem.embeddings.shape == (0, 64) and (sem.label_maps == -1).all()
+    assert Semantics2D(cfg, generator=NoMasks()).run(paths).no_masks == [str(paths[0])]  # from cache too
+
+
+def test_kill_mid_run_loses_at_most_the_image_in_flight(tmp_path):
+    paths = write_images(tmp_path / "images", 8)
+    cache = tmp_path / "cache"
+    child = textwrap.dedent(
+        f"""
+        import sys
+        from pathlib import Path
+        sys.path.insert(0, {str(ROOT)!r})
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_semantics2d import config
+        paths = sorted(Path({str(tmp_path / "images")!r}).glob("*.png"))
+        config(Path({str(cache)!r})).setup().run(paths, on_image=lambda p, s: print("done", p, flush=True))
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    done = []
+    for line in proc.stdout:
+        if line.startswith("done"):
+            done.append(line.split()[1])
+            if len(done) == 3:
+                os.kill(proc.pid, signal.SIGKILL)  # mid-run, while the 4th image is in flight
+                break
+    proc.wait()
+    stage = config(cache).setup()
+    entries = sorted(stage.root.glob("*.npz"))
+    assert 3 <= len(entries) <= 4  # the three reported, maybe the one in flight had just landed
+    for e in entries:
+        ImageSemantics.load(e)  # every file that looks done is whole
+    summary = stage.run(paths)
+    assert set(done) <= set(summary.cached)
+    assert len(summary.cached) == len(entries) and len(summary.computed) == 8 - len(entries)
+    assert not list(stage.root.glob(".*.tmp"))
+
+
+def test_cat_pixels_carry_an_embedding_nearest_the_word_cat(tmp_path):
+    """Two photos on a grey floor, fallback masks, tiny model: each word finds its object."""
+    img = np.full((96, 192, 3), 110, np.uint8)
+    img[16:80, 8:88] = photo("chelsea", (80, 64))
+    img[16:80, 104:184] = photo("coins", (80, 64))
+    path = tmp_path / "scene.png"
+    Image.fromarray(img).save(path)
+    cfg = Semantics2DConfig(masks=FelzenszwalbMasksConfig(scale=500, min_area_fraction=0.02), encoder=tiny_clip_config(device="cpu"),
+                            cache_dir=tmp_path / "cache")
+    stage = cfg.setup()
+    sem = stage.run([path]).load(path)
+    words = ["cat", "coins", "astronaut", "rocket", "moon", "coffee"]
+    txt = stage.encoder.encode_text(words).numpy()
+    for (y, x), word in [((48, 48), "cat"), ((48, 144), "coins")]:
+        row = sem.label_maps[0, y, x]
+        assert row >= 0
+        assert words[int(np.argmax(txt @ sem.embeddings[row]))] == word
