@@ -1,0 +1,178 @@
+"""The HTTP service, as a client would use it: FastAPI's TestClient on a mapped synthetic
+scene, and once the real `lsvdb serve` process beside a CLI query on the same run."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from lang_splat_vdb import synthetic
+from lang_splat_vdb.gaussians import Gaussians
+from lang_splat_vdb.scene import EmbedConfig, Scene, embed_ply
+from lang_splat_vdb.service import create_app
+
+KEY = "s3cret-key"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("svc")
+    truth = synthetic.make_scene("ci", 0)
+    data = synthetic.write_scene(truth, root / "data", render=True)
+    return truth, embed_ply(data / "scene.ply", data, root / "run", EmbedConfig(semantics="oracle", progress=False))
+
+
+@pytest.fixture(scope="module")
+def client(run):
+    with Scene.open(run[1]) as scene:
+        yield TestClient(create_app(scene)), scene
+
+
+def test_health_and_schema(client):
+    c, scene = client
+    h = c.get("/health").json()
+    assert h["status"] == "ok" and h["n_gaussians"] == scene.n_gaussians and h["n_embedded"] <= h["n_gaussians"]
+    assert h["default_threshold"]["cosine"] == 0.5
+    schema = c.get("/openapi.json").json()
+    assert {"/query", "/health", "/objects/{query_id}/{index}.ply"} <= set(schema["paths"])
+    assert "QueryRequest" in schema["components"]["schemas"]
+
+
+def test_query_then_download_the_object(client, run):
+    c, scene = client
+    truth = run[0]
+    cat = truth.objects[truth.instances("cat")[0]]
+    r = c.post("/query", json={"text": "cat; moon", "members": True})
+    assert r.status_code == 200
+    body = r.json()
+    assert len(body["query_id"]) == 32 and body["n_matches"].keys() == {"cat", "moon"}
+    first_cat = next(o for o in body["objects"] if o["label"] == "cat")
+    assert np.all(np.asarray(first_cat["centroid"]) >= cat.box_min.numpy())
+    assert np.all(np.asarray(first_cat["centroid"]) <= cat.box_max.numpy())
+    assert first_cat["frame"] == "capture" and len(first_cat["member_ids"]) == first_cat["n_gaussians"]
+    ply = c.get(first_cat["ply_url"])
+    assert ply.status_code == 200 and ply.headers["content-type"] == "application/octet-stream"
+    assert 'filename="cat_' in ply.headers["content-disposition"]
+    path = scene.run_dir.parent / "downloaded.ply"
+    path.write_bytes(ply.content)
+    g = Gaussians.read_ply(path)
+    assert g.n == first_cat["n_gaussians"]
+    np.testing.assert_allclose(g.means.numpy(), scene.xyz[np.sort(first_cat["member_ids"])], atol=1e-5)
+    # The same request again is the same answer (kept), a different one a new id.
+    again = c.post("/query", json={"text": "cat; moon", "members": True}).json()
+    assert again["query_id"] == body["query_id"] and again["objects"] == body["objects"]
+    other = c.post("/query", json={"text": "cat", "limit": 20}).json()
+    assert other["query_id"] != body["query_id"] and other["n_matches"]["cat"] <= 20
+    assert "member_ids" not in other["objects"][0] or other["objects"][0]["member_ids"] is None
+
+
+@pytest.mark.parametrize(
+    "body, status, words",
+    [
+        ({"text": ""}, 400, "empty"),
+        ({"text": "     "}, 400, "empty"),
+        ({"text": "x" * 10_000}, 422, "1000 characters"),
+        ({"text": "cat", "threshold": 1.5}, 422, "threshold"),
+        ({"text": "cat", "threshold": -2}, 422, "threshold"),
+        ({"text": "cat", "mode": "relevancy", "threshold": -0.5}, 400, "threshold"),
+        ({"text": "cat", "limit": 0}, 422, "limit"),
+        ({"text": "cat", "limit": 1_000_000_000}, 400, "limit"),
+        ({"text": "cat", "mode": "fuzzy"}, 422, "mode"),
+        ({"text": "dog"}, 400, "vocabulary"),
+        ({}, 422, "text"),
+        ({"text": 5}, 422, "text"),
+    ],
+)
+def test_bad_requests_get_a_json_error_not_a_stack_trace(client, body, status, words):
+    c, _ = client
+    r = c.post("/query", json=body)
+    assert r.status_code == status, r.text
+    assert words in r.json()["error"] and "Traceback" not in r.text
+
+
+def test_unknown_or_malicious_object_urls_are_404(client):
+    c, _ = client
+    qid = c.post("/query", json={"text": "cat"}).json()["query_id"]
+    for url, words in [
+        ("/objects/not-an-id/0.ply", "32 hex"),
+        ("/objects/" + "0" * 32 + "/0.ply", "unknown"),
+        (f"/objects/{qid}/99.ply", "no object 99"),
+        ("/objects/..%2F..%2F..%2Fetc%2Fpasswd/0.ply", "no such endpoint"),
+        ("/objects/../../etc/passwd", "no such endpoint"),
+    ]:
+        r = c.get(url)
+        assert r.status_code == 404 and words in r.json()["error"], (url, r.text)
+    r = c.post("/query", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "not valid JSON" in r.json()["error"]
+
+
+def test_api_key_is_required_when_set(run):
+    with Scene.open(run[1]) as scene:
+        c = TestClient(create_app(scene, api_key=KEY))
+        assert c.get("/health").status_code == 200  # health stays open for probes
+        r = c.post("/query", json={"text": "cat"})
+        assert r.status_code == 401 and "X-API-Key" in r.json()["error"]
+        assert c.post("/query", json={"text": "cat"}, headers={"X-API-Key": "wrong"}).status_code == 401
+        r = c.post("/query", json={"text": "cat"}, headers={"X-API-Key": KEY})
+        assert r.status_code == 200
+        url = r.json()["objects"][0]["ply_url"]
+        assert c.get(url).status_code == 401
+        assert c.get(url, headers={"X-API-Key": KEY}).status_code == 200
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_lsvdb_serve_runs_beside_a_cli_query_of_the_same_run(run, capsys):
+    """The service owns the run's store; `lsvdb query` on the same run still answers (it
+    reads the store's index read-only) and both give the same objects."""
+    import httpx
+
+    from lang_splat_vdb.cli import main
+
+    port = _free_port()
+    env = dict(os.environ, LSVDB_API_KEY=KEY, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "lang_splat_vdb.cli", "serve", str(run[1]), "--port", str(port),
+                             "--log-level", "warning"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.time() + 240
+        while True:
+            try:
+                if httpx.get(url + "/health", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if proc.poll() is not None or time.time() > deadline:
+                out = proc.stdout.read().decode(errors="replace") if proc.poll() is not None else ""
+                pytest.fail(f"lsvdb serve did not come up (exit {proc.poll()}): {out[-2000:]}")
+            time.sleep(0.5)
+        served = httpx.post(url + "/query", json={"text": "cat"}, headers={"X-API-Key": KEY}, timeout=60).json()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            assert main(["query", str(run[1]), "cat", "--json"]) == 0
+        local = json.loads(capsys.readouterr().out)
+        assert [o["n_gaussians"] for o in local["objects"]] == [o["n_gaussians"] for o in served["objects"]]
+        np.testing.assert_allclose(local["objects"][0]["centroid"], served["objects"][0]["centroid"], atol=1e-9)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
