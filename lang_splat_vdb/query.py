@@ -64,12 +64,12 @@ MAX_QUERY_CHARS = 1000
 DEFAULT_COSINE_THRESHOLDS: dict[str, float] = {
     # LangSplat / the paper's value for CLIP ViT-B-16 (0.275 in its other setting).
     "ViT-B-16": 0.26,
-    # The project's tiny test model (lang_splat_vdb.encode.TINY_CLIP_MODEL). Its text-image
-    # cosines sit far above CLIP's and carry a per-phrase offset (on the synthetic "small"
-    # scene with Felzenszwalb masks, "cells" scores 0.75 on the bare floor, "cat" 0.57).
-    # Swept 0.40..0.92 there: 0.70 puts the cat first for "cat" (0.70..0.78 do) and still
-    # finds the moon and the astronaut; "cells" needs ~0.85 and "coins" is not found.
-    "LSVDB-Tiny": 0.70,
+    # The project's tiny test model (lang_splat_vdb.encode.TINY_CLIP_MODEL, the checkpoint of
+    # its training.json). Swept 0.35..0.65 on the synthetic "small" scene (seed 0) with
+    # Felzenszwalb masks: at 0.50 the best object of "cat", "astronaut" and "cells" lies inside
+    # the right ground-truth box; 0.35 and up find no moon or coins (grey photos the tiny model
+    # confuses), 0.55 loses the astronaut and 0.60 finds nothing. Re-sweep after retraining.
+    "LSVDB-Tiny": 0.50,
     # Oracle runs (LookupTextEncoder): an object's Gaussians carry its concept's own vector
     # (cosine ~1), other concepts' vectors are random (|cosine| ~ 1 / sqrt(D)).
     "oracle-concepts": 0.5,

@@ -4,19 +4,27 @@ The model is a real open_clip CLIP (config lang_splat_vdb/assets/tiny_clip/LSVDB
 registered with open_clip.add_model_config): a ModifiedResNet image tower (RN50's design, one
 block per stage, width 16, 64 x 64 input; it learnt these textures in half the steps a ViT of
 the same cost needed) and a 2-layer text transformer over open_clip's usual tokenizer. It is
-trained contrastively from scratch with a fixed seed so that the project's end-to-end tests can check meaning: the text "cat" is nearest
-to crops of the cat photo. It knows only CONCEPTS below; the synthetic scenes texture their
-objects with the same photos and name them with the same words.
+trained contrastively from scratch with a fixed seed so that the project's end-to-end tests
+can check meaning: the text "cat" is nearest to crops of the cat photo. It knows only
+CONCEPTS below; the synthetic scenes texture their objects with the same photos and name
+them with the same words.
 
 Every training view goes through the pipeline's own crop function
 (lang_splat_vdb.encode.mask_crops), so the model sees what the pipeline shows it: an object
 (a warped, shaded, blurred part of a photo inside a random silhouette on a random
-background) cut out onto white ("masked") or its box crop ("box"), padded square.
+background) cut out onto white ("masked") or its box
+crop ("box"), padded square. A quarter of the views are backgrounds (checkerboard floors,
+stripes, ramps, smooth noise, flat colours, white): they are trained to match LERF's
+negatives and to stay below cosine 0.25 to every concept, so that floors, walls and sky do
+not answer a query.
 
     .venv/bin/python scripts/train_tiny_clip.py            # writes the committed checkpoint
     .venv/bin/python scripts/train_tiny_clip.py --eval-only
 
-Prints zero-shot accuracy on held-out views (another random seed than training).
+Prints zero-shot accuracy on held-out views (another random seed than training) and the
+cosines a query threshold has to separate; writes both into training.json. Measured on the
+project machine: 148 s with both cores free (269 CPU-seconds; 5-9 min while other jobs
+shared the cores), zero-shot accuracy 0.900 over 13 concepts.
 """
 
 from __future__ import annotations
@@ -251,11 +259,12 @@ def background_textures(g: torch.Generator, n: int) -> torch.Tensor:
     return torch.where(white.view(n, 1, 1, 1), torch.ones_like(out), out.clamp(0, 1))
 
 
-def held_out_views(photos: torch.Tensor, per_concept: int = 30, seed: int = 12345) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Views from a generator seed the training never uses."""
+def held_out_views(photos: torch.Tensor, per_concept: int = 30, seed: int = 12345,
+                   undistort: bool = False) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Views from a generator seed the training never uses (undistort: see train)."""
     g = torch.Generator().manual_seed(seed)
     labels = torch.arange(len(CONCEPTS)).repeat_interleave(per_concept)
-    return make_views(photos, labels, g, aspects=photo_aspects()), labels
+    return make_views(photos, labels, g, aspects=photo_aspects() if undistort else None), labels
 
 
 def held_out_backgrounds(n: int = 120, seed: int = 54321) -> torch.Tensor:
@@ -265,8 +274,15 @@ def held_out_backgrounds(n: int = 120, seed: int = 54321) -> torch.Tensor:
 
 
 def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 120, refresh: int = 16,
-          background_share: float = 0.25, model_name: str = TINY_CLIP_MODEL) -> Tuple[torch.nn.Module, dict]:
+          background_share: float = 0.25, undistort: bool = False,
+          model_name: str = TINY_CLIP_MODEL) -> Tuple[torch.nn.Module, dict]:
     """Contrastive training from scratch.
+
+    undistort: sample the photos at their own aspect ratio and show a fifth of them whole
+    (make_views' aspects). Tried: held-out accuracy 0.915 instead of 0.900 and better on
+    ground-truth masks of rendered scenes, but on the synthetic "small" scene with
+    Felzenszwalb masks the lifted moon fell below every cosine threshold that kept "cat"
+    right, so it is off for the committed checkpoint.
 
     Views come from a pool (pool_per_concept per concept) of which `refresh` are replaced by
     fresh views every step: making views costs more than a step of this model, and a
@@ -276,7 +292,7 @@ def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     t0 = time.time()
-    photos, aspects = photo_tensor(), photo_aspects()
+    photos, aspects = photo_tensor(), (photo_aspects() if undistort else None)
     backgrounds = background_textures(g, 256)
     model, tokenizer = build_model(model_name=model_name)
     k = len(CONCEPTS)
@@ -339,7 +355,7 @@ def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 
         if step % 50 == 0 or step == steps - 1:
             acc = float((logits[fg, :k].argmax(1) == labels[fg]).float().mean())
             print(f"step {step:4d}  loss {loss.item():.3f}  batch acc {acc:.2f}  {time.time() - t0:6.1f} s", flush=True)
-    info = {"steps": steps, "batch": batch, "seed": seed, "lr": lr, "pool_per_concept": pool_per_concept,
+    info = {"steps": steps, "batch": batch, "seed": seed, "lr": lr, "pool_per_concept": pool_per_concept, "undistort": undistort,
             "refresh": refresh, "background_share": background_share, "background_max_cosine": BACKGROUND_MAX_COSINE, "train_seconds": round(time.time() - t0, 1),
             "train_cpu_seconds": round(time.process_time(), 1)}
     return model, info
@@ -376,17 +392,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=TINY_CLIP_CHECKPOINT)
+    ap.add_argument("--undistort", action="store_true", help="photos at their own aspect ratio (see train())")
     ap.add_argument("--eval-only", action="store_true", help="evaluate the checkpoint at --out")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     photos = photo_tensor()
-    views, labels = held_out_views(photos)
+    views, labels = held_out_views(photos, undistort=args.undistort)
     if args.eval_only:
         model, tokenizer = build_model(pretrained=str(args.out))
         info = {}
     else:
-        model, info = train(args.steps, args.batch, args.seed, args.lr)
+        model, info = train(args.steps, args.batch, args.seed, args.lr, undistort=args.undistort)
         save(model, args.out)
         # Evaluate what was written, through the loading path users take.
         model, tokenizer = build_model(pretrained=str(args.out))
@@ -404,7 +421,7 @@ def main() -> None:
             "negatives": list(NEGATIVES),
             "zero_shot_accuracy": acc,
             "cosine_quantiles_5_50_95": cosines,
-            "held_out": {"per_concept": len(labels) // len(CONCEPTS), "seed": 12345},
+            "held_out": {"per_concept": len(labels) // len(CONCEPTS), "seed": 12345, "undistort": args.undistort},
             "threads": args.threads,
             "torch": torch.__version__,
             **info,

@@ -174,6 +174,16 @@ def test_tiny_model_zero_shot_accuracy_on_held_out_views(tiny):
     assert acc >= 0.85, acc
 
 
+def test_tiny_model_keeps_backgrounds_away_from_every_concept(tiny):
+    """Floors, walls and sky (textures of no concept) score well below a concept's own views,
+    so a cosine threshold can tell them apart."""
+    script = training_script()
+    views, labels = script.held_out_views(script.photo_tensor(), per_concept=8)
+    q = script.cosine_report(tiny.model, tiny.tokenizer, views, labels, script.held_out_backgrounds(48))
+    right_median, background_median = q["right_concept"][1], q["best_concept_on_background"][1]
+    assert background_median < right_median - 0.2, q
+
+
 def test_text_cat_is_nearest_the_cat_crop(tiny):
     """Whole photos, cut out by a circular mask, in one image: each word finds its photo."""
     script = training_script()

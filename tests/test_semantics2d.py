@@ -156,19 +156,29 @@ def test_kill_mid_run_loses_at_most_the_image_in_flight(tmp_path):
 
 
 def test_cat_pixels_carry_an_embedding_nearest_the_word_cat(tmp_path):
-    """Two photos on a grey floor, fallback masks, tiny model: each word finds its object."""
-    img = np.full((96, 192, 3), 110, np.uint8)
-    img[16:80, 8:88] = photo("chelsea", (80, 64))
-    img[16:80, 104:184] = photo("coins", (80, 64))
-    path = tmp_path / "scene.png"
+    """Every concept's photo on a grey wall, fallback masks, the tiny model: the cat's
+    pixels carry an embedding whose nearest word is "cat", and so for nearly every photo."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_tiny_clip", ROOT / "scripts" / "train_tiny_clip.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    words = list(script.CONCEPTS)
+    cols, tw, th, gap = 7, 80, 64, 16
+    img = np.full((2 * (th + gap) + gap, cols * (tw + gap) + gap, 3), 110, np.uint8)
+    centres = []
+    for i, source in enumerate(script.CONCEPTS.values()):
+        r, c = divmod(i, cols)
+        y, x = gap + r * (th + gap), gap + c * (tw + gap)
+        img[y : y + th, x : x + tw] = np.asarray(Image.fromarray(script.load_photo(source)).resize((tw, th), Image.BILINEAR))
+        centres.append((y + th // 2, x + tw // 2))
+    path = tmp_path / "wall.png"
     Image.fromarray(img).save(path)
-    cfg = Semantics2DConfig(masks=FelzenszwalbMasksConfig(scale=500, min_area_fraction=0.02), encoder=tiny_clip_config(device="cpu"),
+    cfg = Semantics2DConfig(masks=FelzenszwalbMasksConfig(scale=500, min_area_fraction=0.01), encoder=tiny_clip_config(device="cpu"),
                             cache_dir=tmp_path / "cache")
     stage = cfg.setup()
     sem = stage.run([path]).load(path)
-    words = ["cat", "coins", "astronaut", "rocket", "moon", "coffee"]
     txt = stage.encoder.encode_text(words).numpy()
-    for (y, x), word in [((48, 48), "cat"), ((48, 144), "coins")]:
-        row = sem.label_maps[0, y, x]
-        assert row >= 0
-        assert words[int(np.argmax(txt @ sem.embeddings[row]))] == word
+    nearest = [words[int(np.argmax(txt @ sem.embeddings[sem.label_maps[0, y, x]]))] for y, x in centres]
+    assert nearest[words.index("cat")] == "cat"
+    assert sum(n == w for n, w in zip(nearest, words)) >= 10, nearest
