@@ -1,7 +1,14 @@
 """`lsvdb`: the project's command line.
 
-    lsvdb demo [--out outputs/demo] [--preset ci]   map a synthetic scene and print a summary
+    lsvdb demo [--out outputs/demo] [--preset small]  synth -> embed -> query, checked against truth
     lsvdb synth OUT [--preset ci] [--seed 0]        write a synthetic scene with ground truth
+    lsvdb embed --ply scene.ply --data DATASET --out RUN   map any 3DGS PLY scene
+    lsvdb embed CONFIG.yml [--out RUN]              map a trained nerfstudio run
+    lsvdb query RUN "bear" [--json]                 objects that answer a text query
+    lsvdb export RUN "bear" --out bear.ply          the objects' Gaussians as 3DGS PLY
+    lsvdb serve RUN [--host 127.0.0.1 --port 8000 --api-key KEY]   the HTTP JSON service
+
+A RUN is a mapped run folder (lang_splat_vdb/scene.py says what it holds).
 """
 
 from __future__ import annotations
@@ -19,85 +26,349 @@ from lang_splat_vdb import synthetic
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
-    parser.add_argument("--preset", default="ci", choices=sorted(synthetic.PRESETS))
+    parser.add_argument("--preset", default="small", choices=sorted(synthetic.PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--k", type=int, default=8, help="contributors kept per pixel")
-    parser.add_argument("--dim", type=int, default=64, help="embedding dimension of the stand-in embeddings")
-    parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    parser.add_argument("--device", default="auto", help="torch device (auto: cuda if available, else cpu)")
 
 
 def main_demo(args: argparse.Namespace) -> int:
-    """Generate a synthetic scene, compute contributors, lift embeddings, print a summary.
+    """The whole system on a synthetic scene, with no weights to download and no server.
 
-    The 2D semantics are the scene's ground-truth instance masks, each object's mask carrying
-    one random unit vector per concept (two cats share one), so the summary checks the
-    geometry of contributors and lifting alone: every object's Gaussians should come out
-    nearest their own concept's vector.
+    synth (a scene with ground truth) -> embed (weight-free fallback masks, the project's tiny
+    trained CLIP, contributors, lift, embedded Qdrant Edge) -> one query per concept in the
+    scene, each answer checked against the ground truth: a hit when the best object's
+    centroid lies inside a ground-truth box of that concept.
     """
-    from lang_splat_vdb.mapping import map_embeddings
+    from lang_splat_vdb.encode import tiny_clip_config
+    from lang_splat_vdb.masks import FelzenszwalbMasksConfig
+    from lang_splat_vdb.scene import EmbedConfig, Scene, embed_ply
 
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     t0 = time.perf_counter()
     scene = synthetic.make_scene(args.preset, args.seed)
-    data_dir = synthetic.write_scene(scene, args.out / "scene", render=True, device=device, progress=True)
-    t_scene = time.perf_counter() - t0
-    scene = synthetic.load_scene(data_dir)
+    data_dir = synthetic.write_scene(scene, args.out / "data", render=True, device=device, progress=True)
     cams = scene.cameras
     print(
         f"scene: preset {args.preset!r}, seed {args.seed}: {scene.gaussians.n:,} Gaussians, "
         f"{len(scene.objects)} objects, {cams.n} views at {cams.width}x{cams.height} "
-        f"({t_scene:.1f} s) -> {data_dir}"
+        f"({time.perf_counter() - t0:.1f} s) -> {data_dir}"
     )
-
-    concepts = scene.concepts
-    gen = torch.Generator().manual_seed(args.seed)
-    concept_vectors = torch.nn.functional.normalize(torch.randn(len(concepts), args.dim, generator=gen), dim=-1)
-    object_vectors = concept_vectors[[concepts.index(o.label) for o in scene.objects]]
-    masks = [synthetic.read_instance_mask(data_dir / img["instance_mask_path"]) for img in scene.meta["images"]]
-
-    def oracle_semantics(c: int):
-        return masks[c].to(torch.int64) - 1, object_vectors
 
     t0 = time.perf_counter()
-    lifted = map_embeddings(scene.gaussians, cams, oracle_semantics, args.dim, K=args.k, device=device)
-    t_lift = time.perf_counter() - t0
-    obs = lifted.observed.cpu()
-    print(
-        f"contributors + lift (K={args.k}, {device.type}): {cams.n} views in {t_lift:.2f} s; "
-        f"{int(obs.sum()):,} of {scene.gaussians.n:,} Gaussians carry an embedding "
-        f"(mean {lifted.n_obs[obs].float().mean():.1f} masks averaged each)"
+    config = EmbedConfig(
+        masks=FelzenszwalbMasksConfig(),
+        encoder=tiny_clip_config(device=device),
+        contributors_k=args.k,
+        device=device,
     )
+    run = embed_ply(data_dir / "scene.ply", data_dir, args.out / "run", config)
+    print(f"mapped (masks, CLIP, contributors K={args.k}, lift, Qdrant Edge) in {time.perf_counter() - t0:.1f} s -> {run}")
 
-    nearest = (lifted.normalized().cpu() @ concept_vectors.T).argmax(dim=1)
-    print(f"  {'object':<12}{'Gaussians':>10}{'embedded':>10}{'nearest own concept':>22}")
-    for k, o in enumerate(scene.objects):
-        members = o.member_ids
-        seen = members[obs[members]]
-        right = (nearest[seen] == concepts.index(o.label)).float().mean().item() if seen.numel() else float("nan")
-        print(f"  {k}: {o.label:<9}{members.numel():>10}{seen.numel():>10}{right:>21.1%}")
-    floor = (scene.labels < 0).nonzero()[:, 0]
-    leaked = obs[floor].float().mean().item() if floor.numel() else 0.0
-    print(f"  floor Gaussians given an object's embedding (edges, occlusion): {leaked:.1%}")
-
-    out_file = args.out / "lifted.npz"
-    np.savez_compressed(
-        out_file,
-        embeddings=lifted.embeddings.cpu().numpy(),
-        weight_sum=lifted.weight_sum.cpu().numpy(),
-        n_obs=lifted.n_obs.cpu().numpy(),
-    )
-    print(f"lifted embeddings -> {out_file}")
+    hits = 0
+    with Scene.open(run) as mapped:
+        print(f"  {'query':<12}{'objects':>8}  {'best centroid (m)':<24}{'truth centre (m)':<24}hit")
+        for label in scene.concepts:
+            objects = mapped.query(label)
+            truths = [scene.objects[i] for i in scene.instances(label)]
+            if not objects:
+                print(f"  {label:<12}{0:>8}  {'-':<24}{_xyz(truths[0].center):<24}no")
+                continue
+            best = np.asarray(objects[0].centroid)
+            inside = [t for t in truths if np.all(best >= t.box_min.numpy()) and np.all(best <= t.box_max.numpy())]
+            hits += bool(inside)
+            truth = (inside or truths)[0]
+            print(f"  {label:<12}{len(objects):>8}  {_xyz(best):<24}{_xyz(truth.center):<24}{'yes' if inside else 'no'}")
+    print(f"{hits} of {len(scene.concepts)} queries put their best object inside the right ground-truth box")
+    print(f"ask more: lsvdb query {run} \"cat\" --json")
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def _xyz(v) -> str:
+    return "(" + ", ".join(f"{float(x):.2f}" for x in v) + ")"
+
+
+# ----------------------------------------------------------------------------- embed
+
+
+def add_embed_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", nargs="?", type=Path, default=None,
+                        help="a nerfstudio run's config.yml (splatfacto, langsplat-vdb); or give --ply and --data")
+    parser.add_argument("--ply", type=Path, default=None, help="a 3DGS PLY scene (any trainer)")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="nerfstudio-format dataset (transforms.json + images): the PLY's views; for CONFIG.yml, "
+                             "the dataset if it moved since training")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder to write (required with --ply; default for CONFIG.yml: the run's folder)")
+    parser.add_argument("--ply-frame", default="capture", choices=["capture", "original", "training"],
+                        help="frame of the PLY: capture = transforms.json's poses (default); original = COLMAP's, "
+                             "before the dataset's applied_transform; training = nerfstudio's (ns-export)")
+    parser.add_argument("--dataparser-transforms", type=Path, default=None,
+                        help="a nerfstudio run's dataparser_transforms.json (needed for --ply-frame training)")
+    parser.add_argument("--step", type=int, default=None, help="CONFIG.yml: checkpoint step (default: latest)")
+    parser.add_argument("--semantics", default="masks", choices=["masks", "oracle"],
+                        help="masks: masks + CLIP (default); oracle: a synthetic scene's ground-truth masks")
+    parser.add_argument("--masks", default=None, choices=["sam", "felzenszwalb"],
+                        help="mask generator: sam (default; needs --sam-checkpoint) or felzenszwalb (no weights). "
+                             "For a langsplat-vdb CONFIG.yml, flags left out take the run's own settings")
+    parser.add_argument("--sam-checkpoint", type=Path, default=None, help="SAM checkpoint, e.g. sam_vit_h_4b8939.pth")
+    parser.add_argument("--sam-model", default="vit_h", choices=["vit_h", "vit_l", "vit_b"])
+    parser.add_argument("--mask-levels", default="default",
+                        help="comma-separated mask levels: default, whole, part, subpart")
+    parser.add_argument("--level", type=int, default=None, help="index of the level to lift into the store (default 0)")
+    parser.add_argument("--encoder-model", default=None, help="open_clip model name (default ViT-B-16)")
+    parser.add_argument("--encoder-pretrained", default=None,
+                        help="open_clip pretrained tag or a local checkpoint file (default laion2b_s34b_b88k)")
+    parser.add_argument("--tiny", action="store_true",
+                        help="the project's tiny trained test model instead of --encoder-model/--encoder-pretrained")
+    parser.add_argument("--k", type=int, default=None, help="contributors kept per pixel (default 8)")
+    parser.add_argument("--threshold", type=float, default=None, help="default cosine threshold to record in the run")
+    parser.add_argument("--store-url", default=None, help="a Qdrant server (http://host:6333) instead of the embedded store")
+    parser.add_argument("--store-collection", default="gaussians", help="collection name on the Qdrant server")
+    parser.add_argument("--device", default="auto", help="torch device (auto: cuda if available)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def embed_config_from_args(args: argparse.Namespace, base=None):
+    """EmbedConfig from the flags given, on top of `base` (a run's own settings) or defaults."""
+    import dataclasses
+    import os
+
+    from lang_splat_vdb.scene import EmbedConfig
+    from lang_splat_vdb.store import StoreConfig
+
+    cfg = dataclasses.replace(base) if base is not None else EmbedConfig()
+    cfg.semantics = args.semantics
+    cfg.device = args.device
+    cfg.progress = not args.quiet
+    if args.semantics == "masks":
+        from lang_splat_vdb.encode import OpenCLIPEncoderConfig, tiny_clip_config
+        from lang_splat_vdb.masks import FelzenszwalbMasksConfig, SAMMasksConfig
+
+        levels = tuple(v.strip() for v in args.mask_levels.split(",") if v.strip())
+        if args.masks == "felzenszwalb":
+            cfg.masks = FelzenszwalbMasksConfig(levels=levels)
+        elif args.masks == "sam" or args.sam_checkpoint is not None or cfg.masks is None:
+            cfg.masks = SAMMasksConfig(model_type=args.sam_model, checkpoint=args.sam_checkpoint, levels=levels,
+                                       device=args.device)
+        if args.tiny:
+            cfg.encoder = tiny_clip_config(device=args.device)
+        elif args.encoder_model or args.encoder_pretrained or cfg.encoder is None:
+            cfg.encoder = OpenCLIPEncoderConfig(model_name=args.encoder_model or "ViT-B-16",
+                                                pretrained=args.encoder_pretrained or "laion2b_s34b_b88k",
+                                                device=args.device)
+        else:
+            cfg.encoder = dataclasses.replace(cfg.encoder, device=args.device)
+    if args.k is not None:
+        cfg.contributors_k = args.k
+    if args.level is not None:
+        cfg.level = args.level
+    if args.threshold is not None:
+        cfg.query_threshold = args.threshold
+    if args.store_url:
+        cfg.store = StoreConfig(backend="remote", url=args.store_url, collection=args.store_collection,
+                                api_key=os.environ.get("LSVDB_QDRANT_API_KEY") or None)
+    return cfg
+
+
+def main_embed(args: argparse.Namespace) -> int:
+    """Map a scene into a run folder: masks -> CLIP -> contributors + lift -> store."""
+    from lang_splat_vdb.scene import embed_nerfstudio, embed_ply, read_run_info
+
+    if (args.config is None) == (args.ply is None):
+        raise ValueError("give either a nerfstudio CONFIG.yml or --ply scene.ply --data DATASET (not both)")
+    t0 = time.perf_counter()
+    if args.ply is not None:
+        if args.data is None or args.out is None:
+            raise ValueError("--ply needs --data DATASET (its images and poses) and --out RUN (the run folder to write)")
+        run = embed_ply(args.ply, args.data, args.out, embed_config_from_args(args), ply_frame=args.ply_frame,
+                        dataparser_transforms=args.dataparser_transforms)
+    else:
+        from lang_splat_vdb.reconstruct import read_config
+        from lang_splat_vdb.scene import embed_config_of_run
+
+        base = embed_config_of_run(read_config(args.config)[0])
+        run = embed_nerfstudio(args.config, args.out, embed_config_from_args(args, base), data=args.data, step=args.step)
+    info = read_run_info(run)
+    n = info["scene"].get("n_gaussians")
+    print(f"embedded {info['n_embedded']:,} of {n:,} Gaussians with {info['provenance']['encoder_name']} "
+          f"in {time.perf_counter() - t0:.1f} s -> {run}")
+    print(f"query it: lsvdb query {run} \"cat\"   (or lsvdb serve {run})")
+    return 0
+
+
+# ----------------------------------------------------------------------------- query, export, serve
+
+
+def add_query_arguments(parser: argparse.ArgumentParser, for_export: bool = False) -> None:
+    parser.add_argument("run", type=Path, help="a mapped run folder (lsvdb embed --out)")
+    parser.add_argument("text", help="what to find: \"bear\", \"mug; kettle\", \"chair but not the table\"")
+    parser.add_argument("--threshold", type=float, default=None,
+                        help="cosine (or relevancy with --mode relevancy); default: the encoder's")
+    parser.add_argument("--limit", type=int, default=None, help="at most this many Gaussians per phrase")
+    parser.add_argument("--mode", default="cosine", choices=["cosine", "relevancy"])
+    if for_export:
+        parser.add_argument("--frame", default="capture", choices=["capture", "training", "model"],
+                            help="frame of the written Gaussians (default: capture; model: as the run stores them)")
+    else:
+        parser.add_argument("--frame", default="capture", choices=["capture", "training"],
+                            help="coordinates of the objects (default: the capture frame)")
+    parser.add_argument("--device", default="auto", help="where the text encoder runs")
+    if not for_export:
+        parser.add_argument("--json", action="store_true", help="print the answer as JSON")
+        parser.add_argument("--members", action="store_true", help="with --json: each object's Gaussian ids")
+
+
+def _answer(args: argparse.Namespace):
+    from lang_splat_vdb.scene import Scene
+
+    scene = Scene.open(args.run, device=args.device)
+    try:
+        scene.warm_up()
+        frame = "capture" if args.frame == "model" else args.frame
+        answer = scene.answer(args.text, args.threshold, args.limit, args.mode, frame=frame)
+    except BaseException:
+        scene.close()
+        raise
+    return scene, answer
+
+
+def main_query(args: argparse.Namespace) -> int:
+    """Print the objects that answer a text query (a table, or JSON with --json)."""
+    import json
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # library warnings; the answer's own go to its "warnings"
+        scene, answer = _answer(args)
+    with scene:
+        if args.json:
+            print(json.dumps(answer.to_dict(with_members=args.members), indent=2))
+            return 0
+        for w in answer.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        n = ", ".join(f"{k!r}: {len(v[0])}" for k, v in answer.matches.items())
+        unit = "capture frame" if args.frame == "capture" else "training frame"
+        print(f"{args.text!r} ({answer.mode} >= {answer.threshold:g}): Gaussians matched {n}; "
+              f"{len(answer.objects)} objects ({unit}); {answer.timings_ms['total']:.1f} ms")
+        if answer.objects:
+            print(f"  {'#':>3} {'label':<16}{'centroid':>26}{'extent':>26}{'Gaussians':>10}{'mean score':>11}")
+        for o in answer.objects:
+            c = " ".join(f"{v:7.3f}" for v in o.centroid)
+            e = " ".join(f"{v:7.3f}" for v in o.extent)
+            print(f"  {o.index:>3} {o.label[:15]:<16}{c:>26}{e:>26}{o.n_gaussians:>10}{o.mean_score:>11.3f}")
+    return 0
+
+
+def add_export_arguments(parser: argparse.ArgumentParser) -> None:
+    add_query_arguments(parser, for_export=True)
+    parser.add_argument("--out", type=Path, required=True, help="PLY file to write")
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument("--object", type=int, default=0, help="which object of the answer (default 0, the best)")
+    what.add_argument("--each", action="store_true", help="one PLY per object: OUT_0.ply, OUT_1.ply, ...")
+    what.add_argument("--matches", action="store_true", help="every matched Gaussian, objects or not")
+    what.add_argument("--recoloured", action="store_true",
+                      help="the whole scene with the objects recoloured (the paper's visualisation)")
+
+
+def main_export(args: argparse.Namespace) -> int:
+    """Query, then write the answer's Gaussians as 3DGS PLY."""
+    import warnings
+
+    from lang_splat_vdb.export import export_ply, export_recoloured
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scene, answer = _answer(args)
+    with scene:
+        for w in answer.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        objs = answer.objects
+        frame = args.frame
+        if args.matches:
+            ids = np.concatenate([v[0] for v in answer.matches.values()])
+            if ids.size == 0:
+                raise ValueError(f"{args.text!r} matched no Gaussian; try a lower --threshold")
+            path = export_ply(scene, ids, args.out, frame)
+            print(f"{len(np.unique(ids))} matched Gaussians -> {path}")
+            return 0
+        if not objs:
+            raise ValueError(f"{args.text!r} found no object (Gaussians matched: "
+                             f"{ {k: len(v[0]) for k, v in answer.matches.items()} }); try a lower --threshold")
+        if args.recoloured:
+            path = export_recoloured(scene, objs, args.out, frame)
+            print(f"scene with {len(objs)} objects recoloured -> {path}")
+        elif args.each:
+            for o in objs:
+                path = export_ply(scene, o, args.out.with_name(f"{args.out.stem}_{o.index}{args.out.suffix or '.ply'}"), frame)
+                print(f"object {o.index} ({o.label}, {o.n_gaussians} Gaussians) -> {path}")
+        else:
+            if not 0 <= args.object < len(objs):
+                raise ValueError(f"--object {args.object}: the answer has {len(objs)} objects (0..{len(objs) - 1})")
+            o = objs[args.object]
+            path = export_ply(scene, o, args.out, frame)
+            print(f"object {o.index} ({o.label}, {o.n_gaussians} Gaussians, centroid "
+                  f"{np.round(o.centroid, 3).tolist()}) -> {path}")
+    return 0
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", type=Path, help="a mapped run folder")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--api-key", default=None,
+                        help="require this key in the X-API-Key header (default: $LSVDB_API_KEY, else none)")
+    parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+
+
+def main_serve(args: argparse.Namespace) -> int:
+    """Serve the run over HTTP (POST /query, GET /objects/{id}/{k}.ply, GET /health)."""
+    import os
+
+    from lang_splat_vdb.service import serve
+
+    key = args.api_key or os.environ.get("LSVDB_API_KEY") or None
+    if args.host not in ("127.0.0.1", "localhost", "::1") and key is None:
+        print(f"warning: serving on {args.host} without an API key: anyone who can reach this port can query the "
+              f"scene and download its Gaussians (--api-key)", file=sys.stderr)
+    print(f"serving {args.run} on http://{args.host}:{args.port} (schema: /docs)", file=sys.stderr)
+    serve(args.run, host=args.host, port=args.port, api_key=key, log_level=args.log_level)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lsvdb", description="Open-vocabulary queries on Gaussian splats.")
     sub = parser.add_subparsers(dest="command", required=True)
     add_demo_arguments(sub.add_parser("demo", help="map a synthetic scene end to end and print a summary"))
     synthetic.add_synth_arguments(sub.add_parser("synth", help="write a synthetic scene with ground truth"))
+    add_embed_arguments(sub.add_parser("embed", help="map a scene (3DGS PLY + dataset, or a nerfstudio run) into a run folder"))
+    add_query_arguments(sub.add_parser("query", help="objects that answer a text query"))
+    add_export_arguments(sub.add_parser("export", help="write a query's objects as 3DGS PLY"))
+    add_serve_arguments(sub.add_parser("serve", help="serve a run over HTTP (FastAPI)"))
+    return parser
+
+
+HANDLERS = {
+    "demo": main_demo,
+    "synth": synthetic.main_synth,
+    "embed": main_embed,
+    "query": main_query,
+    "export": main_export,
+    "serve": main_serve,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"demo": main_demo, "synth": synthetic.main_synth}
-    return handlers[args.command](args)
+    try:
+        return HANDLERS[args.command](args)
+    except ValueError as e:  # our errors say what was wrong and what to do: no traceback
+        print(f"lsvdb {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":
