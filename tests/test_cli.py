@@ -94,8 +94,12 @@ def test_errors_are_one_line_with_what_to_do(mapped, capsys, tmp_path):
 
 
 def test_demo_and_synth_still_work(tmp_path, capsys):
+    # The ci preset is too small for the tiny model's semantics (test_scene checks those on
+    # "small"); here: the demo runs end to end, leaves a mapped run, and reports every query.
     rc, out, _ = lsvdb(capsys, "demo", "--out", tmp_path / "demo", "--preset", "ci")
-    assert rc == 0 and "nearest own concept" in out and (tmp_path / "demo" / "lifted.npz").is_file()
+    assert rc == 0 and "queries put their best object inside the right ground-truth box" in out
+    assert (tmp_path / "demo" / "run" / "lsvdb_run.json").is_file()
+    assert out.count("\n  ") >= 1 + len(synthetic.make_scene("ci", 0).concepts)  # header + a row per concept
 
 
 @pytest.fixture(scope="module")
