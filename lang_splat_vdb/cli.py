@@ -42,6 +42,7 @@ def main_demo(args: argparse.Namespace) -> int:
     """
     from lang_splat_vdb.encode import tiny_clip_config
     from lang_splat_vdb.masks import FelzenszwalbMasksConfig
+    from lang_splat_vdb.export import export_ply, export_recoloured
     from lang_splat_vdb.scene import EmbedConfig, Scene, embed_ply
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
@@ -66,7 +67,8 @@ def main_demo(args: argparse.Namespace) -> int:
     run = embed_ply(data_dir / "scene.ply", data_dir, args.out / "run", config)
     print(f"mapped (masks, CLIP, contributors K={args.k}, lift, Qdrant Edge) in {time.perf_counter() - t0:.1f} s -> {run}")
 
-    hits = 0
+    hits, found = 0, []
+    exports = args.out / "exports"
     with Scene.open(run) as mapped:
         print(f"  {'query':<12}{'objects':>8}  {'best centroid (m)':<24}{'truth centre (m)':<24}hit")
         for label in scene.concepts:
@@ -78,10 +80,17 @@ def main_demo(args: argparse.Namespace) -> int:
             best = np.asarray(objects[0].centroid)
             inside = [t for t in truths if np.all(best >= t.box_min.numpy()) and np.all(best <= t.box_max.numpy())]
             hits += bool(inside)
+            found.append(objects[0])
+            export_ply(mapped, objects[0], exports / f"{label}.ply")
             truth = (inside or truths)[0]
             print(f"  {label:<12}{len(objects):>8}  {_xyz(best):<24}{_xyz(truth.center):<24}{'yes' if inside else 'no'}")
+        if found:
+            export_recoloured(mapped, found, exports / "scene_recoloured.ply")
     print(f"{hits} of {len(scene.concepts)} queries put their best object inside the right ground-truth box")
-    print(f"ask more: lsvdb query {run} \"cat\" --json")
+    print(f"each best object's Gaussians (3DGS PLY, capture frame) and the recoloured scene -> {exports}")
+    print(f"ask more:     lsvdb query {run} \"cat\" --json")
+    print(f"HTTP service: lsvdb serve {run}   (127.0.0.1:8000, schema at /docs)")
+    print(f"any 3DGS viewer opens {exports / 'scene_recoloured.ply'}; nerfstudio's viewer panel: README, 'In the viewer'")
     return 0
 
 
