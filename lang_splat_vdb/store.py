@@ -737,7 +737,12 @@ class IvfIndex:
             return np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32)
         cs = self.centroids[cl] @ q  # exact mean scores of the candidate clusters
         # a row needs |residual| >= need
-        need = (t - cs) / margin if clusters is None else np.full(len(cl), -np.inf, np.float32)
+        if clusters is not None:
+            need = np.full(len(cl), -np.inf, np.float32)
+        elif margin > 0:
+            need = (t - cs) / margin
+        else:  # residuals cannot move a score (e.g. one-hot data): the cluster mean decides
+            need = np.where(cs >= t, -np.inf, np.inf).astype(np.float32)
         start, size = self.offsets[cl], self.sizes[cl]
         # Vectorised binary search of each cluster's decreasing norms for its prefix length.
         lo, hi = np.zeros(len(cl), np.int64), size.copy()
