@@ -251,6 +251,27 @@ def _fingerprint(embeddings: np.ndarray, xyz: np.ndarray) -> str:
     h.update(np.ascontiguousarray(xyz[rows], dtype=np.float32).tobytes())
     return h.hexdigest()[:32]
 
+def _prior_population(manifest: dict, fingerprint: str, n: int, overwrite: bool, holder: str, hint: str):
+    """The manifest's population record if it is of these inputs (to resume or keep), else
+    None: a record of other embeddings is an error unless overwrite, when the caller must
+    empty the store before populating again."""
+    pop = manifest.get("population")
+    if pop is None or (pop["fingerprint"] == fingerprint and pop["n_total"] == n):
+        return pop
+    if not overwrite:
+        state = "complete" if pop.get("complete") else f"partial ({pop['done']} of {pop['n_total']})"
+        raise StoreError(f"{holder} holds a {state} population of other embeddings "
+                         f"(N={pop['n_total']}); pass overwrite=True to replace it{hint}")
+    return None
+
+
+def _start_population(manifest: dict, pop, fingerprint: str, n: int) -> int:
+    """Record a population of n points as begun; returns the first index still to write."""
+    start = 0 if pop is None else int(pop["done"])
+    manifest["population"] = {"n_total": n, "fingerprint": fingerprint, "done": start, "complete": False}
+    manifest["generation"] = int(manifest.get("generation", 0)) + 1
+    return start
+
 
 def _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, dim: int):
     emb = np.asarray(embeddings)
@@ -970,21 +991,14 @@ class EdgeStore:
         emb, arrays = _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, self.dim)
         n = emb.shape[0]
         fp = _fingerprint(emb, arrays["xyz"])
-        pop = self.manifest.get("population")
-        if pop is not None and (pop["fingerprint"] != fp or pop["n_total"] != n):
-            if not overwrite:
-                state = "complete" if pop.get("complete") else f"partial ({pop['done']} of {pop['n_total']})"
-                raise StoreError(f"the store at {self.root} holds a {state} population of other embeddings "
-                                 f"(N={pop['n_total']}); pass overwrite=True to replace it, or use another path")
+        pop = _prior_population(self.manifest, fp, n, overwrite, f"the store at {self.root}", ", or use another path")
+        if pop is None and self.manifest.get("population") is not None:
             self._reset()
-            pop = None
         if pop is not None and pop.get("complete"):
             if self.config.resolved_index() == "ivf":
                 self._ensure_ivf(emb, arrays)
             return
-        start = 0 if pop is None else int(pop["done"])
-        self.manifest["population"] = {"n_total": n, "fingerprint": fp, "done": start, "complete": False}
-        self.manifest["generation"] = int(self.manifest.get("generation", 0)) + 1
+        start = _start_population(self.manifest, pop, fp, n)
         _write_json_atomic(self.manifest_path, self.manifest)
         timings: dict[str, float] = {}
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -1382,21 +1396,14 @@ class RemoteStore:
         emb, arrays = _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, self.dim)
         n = emb.shape[0]
         fp = _fingerprint(emb, arrays["xyz"])
-        pop = self.manifest.get("population")
-        if pop is not None and (pop["fingerprint"] != fp or pop["n_total"] != n):
-            if not overwrite:
-                state = "complete" if pop.get("complete") else f"partial ({pop['done']} of {pop['n_total']})"
-                raise StoreError(f"collection {self.name!r} at {self.where} holds a {state} population of other "
-                                 f"embeddings (N={pop['n_total']}); pass overwrite=True to replace it")
+        pop = _prior_population(self.manifest, fp, n, overwrite, f"collection {self.name!r} at {self.where}", "")
+        if pop is None and self.manifest.get("population") is not None:
             self._call("drop the collection", self.client.delete_collection, self.name)
             self.manifest["population"] = None
             self._create()
-            pop = None
         if pop is not None and pop.get("complete"):
             return
-        start = 0 if pop is None else int(pop["done"])
-        self.manifest["population"] = {"n_total": n, "fingerprint": fp, "done": start, "complete": False}
-        self.manifest["generation"] = int(self.manifest.get("generation", 0)) + 1
+        start = _start_population(self.manifest, pop, fp, n)
         self._save_manifest()
         t0 = time.perf_counter()
         bs = int(self.config.batch_size)
