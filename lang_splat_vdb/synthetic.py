@@ -57,9 +57,9 @@ CONCEPTS: dict[str, str] = {
 }
 """Plain-word label -> the ``skimage.data`` photo that textures objects of that concept.
 
-All of them ship inside scikit-image (no download). The same words and photos as the tiny
-test model's training script (scripts/train_tiny_clip.py, issue 4), so a query for a label
-can be checked against the objects of that label in a scene.
+All of them ship inside scikit-image (no download). The tiny test model's training script
+(scripts/train_tiny_clip.py) takes its concepts from here, all but "gravel", so a query for a
+label can be checked against the objects of that label in a scene.
 """
 
 

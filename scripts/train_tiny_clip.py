@@ -45,26 +45,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lang_splat_vdb.encode import TINY_CLIP_CHECKPOINT, TINY_CLIP_MODEL, _open_clip, mask_crops  # noqa: E402
+from lang_splat_vdb.synthetic import CONCEPTS as SCENE_CONCEPTS  # noqa: E402
 
-# The canonical concept list: word -> scikit-image photo (skimage.data.<name>). synthetic.py
-# uses the same words and photos as object textures.
-CONCEPTS: Dict[str, str] = {
-    "cat": "chelsea",
-    "astronaut": "astronaut",
-    "coffee": "coffee",
-    "rocket": "rocket",
-    "coins": "coins",
-    "camera": "camera",
-    "horse": "horse",
-    "moon": "moon",
-    "galaxy": "hubble_deep_field",
-    "cells": "immunohistochemistry",
-    "motorcycle": "stereo_motorcycle",
-    "brick": "brick",
-    "grass": "grass",
-}
-# Left out: "gravel" (skimage.data.gravel) is, at 64 x 64 and blurred, the same grey noise as
-# "grass"; the tiny model confused them half of the time.
+# The concepts: synthetic.CONCEPTS (word -> skimage.data photo, the scenes' object textures),
+# in its order, less "gravel": at 64 x 64 and blurred it is the same grey noise as "grass",
+# and the tiny model confused them half of the time.
+UNTRAINED = ("gravel",)
+CONCEPTS: Dict[str, str] = {word: photo for word, photo in SCENE_CONCEPTS.items() if word not in UNTRAINED}
 TEMPLATES = ("{}", "a {}", "the {}", "a photo of a {}", "a picture of the {}", "a rendering of a {}", "a {} in the scene")
 EVAL_TEMPLATE = "a photo of a {}"
 # LERF's canonical negatives: trained as texts that match no view, so relevancy works.
