@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import json
 import warnings
 
@@ -103,26 +102,14 @@ def test_demo_and_synth_still_work(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def splatfacto_run(mapped):
+def splatfacto_run(mapped, splatfacto_run_folder):
     """A splatfacto run folder as ns-train lays it out (config.yml, dataparser_transforms.json,
     a checkpoint), holding the synthetic scene's Gaussians in nerfstudio's training frame."""
-    from nerfstudio.configs.method_configs import method_configs
-
     from lang_splat_vdb.scene import capture_to_training_matrix
 
     truth, root = mapped
     data = root / "data"
-    config = copy.deepcopy(method_configs["splatfacto"])
-    config.pipeline.datamanager.data = data
-    config.output_dir = root / "outputs"
-    config.timestamp = "t0"
-    config.set_timestamp()
-    config.save_config()
-    run = config.get_base_dir()
-    parser = copy.deepcopy(config.pipeline.datamanager.dataparser)
-    parser.data, parser.load_3D_points = data, False
-    outputs = parser.setup().get_dataparser_outputs("train")
-    outputs.save_dataparser_transform(run / "dataparser_transforms.json")
+    _, run, outputs = splatfacto_run_folder(data, root / "outputs")
     ctt = capture_to_training_matrix(outputs.dataparser_transform.numpy(), float(outputs.dataparser_scale))
     g = transform_gaussians(Gaussians.read_ply(data / "scene.ply"), ctt)
     n = g.n

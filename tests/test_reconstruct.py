@@ -8,7 +8,6 @@ training, so plain splatfacto runs are covered on a CPU; tests/test_method.py lo
 
 from __future__ import annotations
 
-import copy
 import inspect
 import json
 import shutil
@@ -118,24 +117,12 @@ def test_cameras_match_splatfactos_view_matrices():
 
 
 @pytest.fixture(scope="module")
-def splatfacto_run(tmp_path_factory):
+def splatfacto_run(tmp_path_factory, splatfacto_run_folder):
     """A plain splatfacto run folder, as ns-train lays it out, with two checkpoints."""
-    from nerfstudio.configs.method_configs import method_configs
-
     root = tmp_path_factory.mktemp("run")
     data = write_scene(make_scene("ci"), root / "scene", render=False)
-    config = copy.deepcopy(method_configs["splatfacto"])
-    config.pipeline.datamanager.data = data
-    config.pipeline.datamanager.dataparser.downscale_factor = 1  # no images written: do not open one
-    config.output_dir = root / "outputs"
-    config.timestamp = "t0"
-    config.set_timestamp()
-    config.save_config()
-    run = config.get_base_dir()
-    parser = copy.deepcopy(config.pipeline.datamanager.dataparser)
-    parser.data, parser.load_3D_points = data, False
-    outputs = parser.setup().get_dataparser_outputs("train")
-    outputs.save_dataparser_transform(run / "dataparser_transforms.json")
+    # no images written: downscale_factor 1 keeps the dataparser from opening one
+    _, run, outputs = splatfacto_run_folder(data, root / "outputs", downscale_factor=1)
     params = {}
     for step, seed in ((3, 1), (12, 2)):
         params[step] = random_params(n=200 + step, seed=seed)
