@@ -234,7 +234,12 @@ class OpenCLIPEncoder:
         self.image_size = int(size if isinstance(size, int) else size[0])
         self.mean = torch.tensor(pp["mean"], device=self.device).view(1, 3, 1, 1)
         self.std = torch.tensor(pp["std"], device=self.device).view(1, 3, 1, 1)
-        self.dtype = next(model.visual.parameters()).dtype
+        # The dtype the image tower's first layer takes: under open_clip's fp16/bf16 precision the
+        # weights are converted but embeddings such as class_embedding stay float32.
+        self.dtype = next(
+            (m.weight.dtype for m in model.visual.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))),
+            next(model.visual.parameters()).dtype,
+        )
         with torch.no_grad():
             probe = self.model.encode_text(self.tokenizer(["a"]).to(self.device))
         self.embed_dim = int(probe.shape[-1])

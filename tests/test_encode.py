@@ -111,6 +111,20 @@ def test_random_vit_b_16_embeds_masks_and_text():
     assert enc.encode_masks(image, masks[:0]).shape == (0, 512)
 
 
+def test_half_precision_tower_takes_its_own_input_dtype():
+    # fp16 is what "auto" picks on CUDA; open_clip converts the layers' weights but keeps
+    # class_embedding in float32, so the input dtype must come from the first layer.
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    masks = torch.from_numpy(rng.random((2, 48, 64)) < 0.4)
+    half = tiny_clip_config(precision="fp16", device="cpu").setup()
+    full = tiny_clip_config(precision="fp32", device="cpu").setup()
+    assert half.dtype == torch.float16
+    emb = half.encode_masks(image, masks)
+    assert emb.dtype == torch.float32
+    assert torch.all((emb * full.encode_masks(image, masks)).sum(1) > 0.99)
+
+
 def test_settings_identify_what_changes_embeddings():
     a = OpenCLIPEncoderConfig().settings()
     assert a == OpenCLIPEncoderConfig(device="cpu", batch_size=7, precision="fp32").settings()
