@@ -84,6 +84,54 @@ def synthetic_masks(m: int, h: int, w: int, device: torch.device, seed: int) -> 
     return ((yy - cy) / ay) ** 2 + ((xx - cx) / ax) ** 2 < 1
 
 
+SWEEP = {  # name -> (SAMMasksConfig overrides, TF32)
+    "stock": ({"image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, False),
+    "tf32": ({"image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, True),
+    "encoder_bf16": ({"image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": False}, False),
+    "encoder+decoder_bf16": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": False}, False),
+    "encoder_bf16+low_res": ({"image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": True}, False),
+    "all": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, False),
+    "all+batch1024": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+                       "points_per_batch": 1024}, False),
+}
+
+
+def run_sweep(gen, sam_cfg, images, args, device) -> dict:
+    """SAM seconds per image for each SWEEP setting on the same model and images (median of
+    args.sweep images after one untimed), and a CUDA-time profile of one image of the last."""
+    from dataclasses import replace
+
+    from lang_splat_vdb.masks import SAMMaskGenerator
+
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    out = {}
+    for name, (overrides, use_tf32) in SWEEP.items():
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = use_tf32
+        g = SAMMaskGenerator(replace(sam_cfg, **overrides), model=gen.predictor.model)
+        g(images[0])
+        reset_peak(device)
+        times = []
+        for img in images[1 : 1 + args.sweep]:
+            sync(device)
+            t = time.perf_counter()
+            g(img)
+            sync(device)
+            times.append(time.perf_counter() - t)
+        out[name] = {"seconds_per_image": round(float(np.median(times)), 4), "peak_gib": peak_gib(device)}
+        print(f"sweep {name}: {out[name]}", flush=True)
+    if device.type == "cuda":
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            g(images[1])
+            sync(device)
+        table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=25)
+        args.out.with_suffix(".profile.txt").write_text(table)
+        print(table, flush=True)
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = tf32
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-images", type=int, default=180)
@@ -95,6 +143,11 @@ def main() -> None:
     ap.add_argument("--crop-n-layers", type=int, default=1)
     ap.add_argument("--levels", default="default", help="comma-separated, e.g. whole,part,subpart")
     ap.add_argument("--sam-bf16", action="store_true", help="SAM image encoder under bfloat16 autocast")
+    ap.add_argument("--decoder-bf16", action="store_true", help="SAM prompt encoder + mask decoder under bfloat16 autocast")
+    ap.add_argument("--low-res-filters", action="store_true", help="SAM filters and NMS boxes on the 256x256 logits")
+    ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls and convolutions (float32 layers)")
+    ap.add_argument("--sweep", type=int, default=0, metavar="N",
+                    help="first time SAM on N images for each speed setting (same model), and profile one image")
     ap.add_argument("--keep-all-candidates", action=argparse.BooleanOptionalAction, default=True,
                     help="set SAM's IoU/stability filters to 0 (random weights would drop nearly all)")
     ap.add_argument("--clip-model", default="ViT-B-16")
@@ -114,11 +167,13 @@ def main() -> None:
             args.out = ROOT / "bench" / "results" / "semantics2d_quick_cpu.json"
     if args.threads:
         torch.set_num_threads(args.threads)
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
 
     sam_cfg = SAMMasksConfig(
         model_type=args.sam_type, random_init=True, points_per_side=args.points_per_side,
         points_per_batch=args.points_per_batch, crop_n_layers=args.crop_n_layers,
         levels=tuple(args.levels.split(",")), image_encoder_bf16=args.sam_bf16, device=args.device,
+        mask_decoder_bf16=args.decoder_bf16, filter_on_low_res=args.low_res_filters,
         **({"pred_iou_thresh": 0.0, "stability_score_thresh": 0.0} if args.keep_all_candidates else {}),
     )
     print(f"building SAM {args.sam_type} (random weights) and CLIP {args.clip_model}", flush=True)
@@ -132,15 +187,16 @@ def main() -> None:
     sync(device)
     clip_load = time.perf_counter() - t
 
-    images = make_images(args.n_images + args.warmup, args.height, args.width)
+    images = make_images(max(args.n_images + args.warmup, args.sweep + 1), args.height, args.width)
     h, w = args.height, args.width
+    sweep = run_sweep(gen, sam_cfg, images, args, device) if args.sweep else None
 
     # --- SAM automatic masks (the generator as the pipeline runs it)
     for img in images[: args.warmup]:
         gen(img)
     reset_peak(device)
     sam_times, sam_counts = [], []
-    for img in images[args.warmup :]:
+    for img in images[args.warmup : args.warmup + args.n_images]:
         sync(device)
         t = time.perf_counter()
         masks = gen(img)
@@ -186,7 +242,7 @@ def main() -> None:
         enc.encode_masks(img, synthetic_masks(args.masks_per_image, h, w, device, seed=0))
     reset_peak(device)
     clip_times = []
-    for i, img in enumerate(images[args.warmup :]):
+    for i, img in enumerate(images[args.warmup : args.warmup + args.n_images]):
         segs = synthetic_masks(args.masks_per_image, h, w, device, seed=i + 1)
         sync(device)
         t = time.perf_counter()
@@ -206,6 +262,7 @@ def main() -> None:
         "torch": torch.__version__,
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "crops_per_image": len(crop_boxes),
+        "sam_sweep": sweep,
         "load_seconds": {"sam": round(sam_load, 2), "clip": round(clip_load, 2)},
         "sam": {
             "images_per_s": round(n / sam_s, 3),

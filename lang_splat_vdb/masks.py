@@ -262,6 +262,12 @@ class SAMMasksConfig:
     device: str = "auto"
     image_encoder_bf16: bool = False
     """Run SAM's image encoder under bfloat16 autocast on CUDA (faster; masks may differ slightly)."""
+    mask_decoder_bf16: bool = False
+    """Run SAM's prompt encoder and mask decoder under bfloat16 autocast on CUDA (logits back in float32)."""
+    filter_on_low_res: bool = False
+    """Compute the stability scores, the empty-mask and crop-edge filters and the boxes for NMS on the
+    decoder's 256x256 logits instead of on logits upsampled to the crop (stock SAM). Faster: only the
+    masks that survive NMS are upsampled. Scores and boxes move by a fraction of a low-res pixel."""
 
     def setup(self) -> "SAMMaskGenerator":
         return SAMMaskGenerator(self)
@@ -288,6 +294,8 @@ class SAMMasksConfig:
             "crop_n_points_downscale_factor": self.crop_n_points_downscale_factor,
             "min_mask_region_area": self.min_mask_region_area,
             "image_encoder_bf16": self.image_encoder_bf16,
+            "mask_decoder_bf16": self.mask_decoder_bf16,
+            "filter_on_low_res": self.filter_on_low_res,
         }
 
 
@@ -350,6 +358,20 @@ class SAMMaskGenerator:
         # The mask decoder runs in float32 (its post-processing thresholds logits at 0).
         self.predictor.features = self.predictor.features.float()
 
+    def _decode(self, coords: torch.Tensor, labels: torch.Tensor):
+        """Point prompts [B, 1, 2] (input frame) -> SAM's 3 answers a point: low-res logits
+        [B, 3, 256, 256] and predicted IoU [B, 3], float32 (SamPredictor.predict_torch without
+        its upsampling to the crop, which only the survivors need)."""
+        model = self.predictor.model
+        use_bf16 = self.config.mask_decoder_bf16 and self.device.type == "cuda"
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+            sparse, dense = model.prompt_encoder(points=(coords, labels), boxes=None, masks=None)
+            lowres, iou = model.mask_decoder(
+                image_embeddings=self.predictor.features, image_pe=model.prompt_encoder.get_dense_pe(),
+                sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense, multimask_output=True,
+            )
+        return lowres.float(), iou.float()
+
     def _crop_candidates(self, image: np.ndarray, box: List[int], layer: int, crop_id: int) -> dict:
         """Masks of one crop that pass the filters and the per-crop NMS, as low-res logits."""
         from segment_anything.utils.amg import (
@@ -374,12 +396,16 @@ class SAMMaskGenerator:
                 self.predictor.transform.apply_coords(pts, (ch, cw)), dtype=torch.float32, device=self.device
             )[:, None, :]
             labels = torch.ones(coords.shape[0], 1, dtype=torch.int, device=self.device)
-            logits, iou, lowres = self.predictor.predict_torch(coords, labels, multimask_output=True, return_logits=True)
-            n_ans = logits.shape[1]
-            logits, iou, lowres = logits.flatten(0, 1), iou.flatten(0, 1), lowres.flatten(0, 1)
+            lowres, iou = self._decode(coords, labels)
+            n_ans = lowres.shape[1]
+            iou, lowres = iou.flatten(0, 1), lowres.flatten(0, 1)
             answer = torch.arange(n_ans, device=self.device).repeat(coords.shape[0])
             keep = iou > cfg.pred_iou_thresh if cfg.pred_iou_thresh > 0 else torch.ones_like(iou, dtype=torch.bool)
-            logits, iou, lowres, answer = logits[keep], iou[keep], lowres[keep], answer[keep]
+            iou, lowres, answer = iou[keep], lowres[keep], answer[keep]
+            if cfg.filter_on_low_res:
+                logits = _valid_low_res(lowres, self.predictor.input_size, self.predictor.model.image_encoder.img_size)
+            else:
+                logits = self.predictor.model.postprocess_masks(lowres[:, None], self.predictor.input_size, (ch, cw))[:, 0]
             stab = calculate_stability_score(logits, thr, cfg.stability_score_offset)
             binary = logits > thr
             keep = binary.flatten(1).any(1)
@@ -387,6 +413,8 @@ class SAMMaskGenerator:
                 keep &= stab >= cfg.stability_score_thresh
             binary, iou, lowres, answer = binary[keep], iou[keep], lowres[keep], answer[keep]
             boxes = batched_mask_to_box(binary)
+            if cfg.filter_on_low_res:
+                boxes = _low_res_boxes_to_crop(boxes, logits.shape[-2:], (ch, cw))
             keep = ~is_box_near_crop_edge(boxes, box, [0, 0, image.shape[1], image.shape[0]])
             parts["boxes"].append(uncrop_boxes_xyxy(boxes[keep], box).float())
             parts["iou"].append(iou[keep])
@@ -481,6 +509,29 @@ class SAMMaskGenerator:
         out = {k: v[keep] for k, v in cand.items()}
         out["members"] = members[keep]
         return segs[keep], out
+
+
+def _valid_low_res(lowres: torch.Tensor, input_size, encoder_size: int) -> torch.Tensor:
+    """[M, 256, 256] decoder logits -> the part that covers the resized crop (SAM resizes the
+    crop's longer side to encoder_size, 1024, and pads the rest at the bottom/right)."""
+    scale = lowres.shape[-1] / encoder_size
+    h, w = (int(np.ceil(s * scale)) for s in input_size)
+    return lowres[:, :h, :w]
+
+
+def _low_res_boxes_to_crop(boxes: torch.Tensor, low_res_hw, crop_hw) -> torch.Tensor:
+    """XYXY boxes in low-res pixels (inclusive) -> XYXY in crop pixels (inclusive, clamped)."""
+    lh, lw = low_res_hw
+    ch, cw = crop_hw
+    sx, sy = cw / lw, ch / lh
+    out = boxes.float().clone()
+    out[:, 0] = boxes[:, 0] * sx
+    out[:, 2] = (boxes[:, 2] + 1) * sx - 1
+    out[:, 1] = boxes[:, 1] * sy
+    out[:, 3] = (boxes[:, 3] + 1) * sy - 1
+    out[:, 0::2] = out[:, 0::2].clamp(0, cw - 1)
+    out[:, 1::2] = out[:, 1::2].clamp(0, ch - 1)
+    return out.round().to(boxes.dtype)
 
 
 def clean_small_regions(mask: np.ndarray, min_area: int) -> Tuple[np.ndarray, bool]:

@@ -242,6 +242,21 @@ def test_sam_default_level_matches_stock_generator():
     np.testing.assert_array_equal(ours_ids[ours.label_maps[0].numpy()], stock_ids[expected])
 
 
+def test_low_res_filters_keep_nearly_the_same_masks():
+    """filter_on_low_res scores and boxes candidates on the 256x256 logits: the masks it keeps
+    match the crop-resolution path's one to one and the label maps agree almost everywhere."""
+    kw = dict(points_per_side=8, crop_n_layers=1, min_mask_region_area=20, points_per_batch=16, device="cpu")
+    img = make_image(seed=3)
+    full = SAMMaskGenerator(SAMMasksConfig(**kw), model=colour_sam())(img)
+    low = SAMMaskGenerator(SAMMasksConfig(filter_on_low_res=True, **kw), model=colour_sam())(img)
+    assert len(full) > 5 and abs(len(low) - len(full)) <= max(1, len(full) // 10)
+    a, b = full.segmentations.flatten(1).float(), low.segmentations.flatten(1).float()
+    inter = b @ a.T
+    iou = inter / (b.sum(1)[:, None] + a.sum(1)[None] - inter)
+    assert (iou.max(1).values > 0.9).float().mean() >= 0.9
+    assert (full.label_maps >= 0).eq(low.label_maps >= 0).float().mean() > 0.97
+
+
 def test_random_weights_sam_runs():
     cfg = SAMMasksConfig(points_per_side=4, crop_n_layers=1, pred_iou_thresh=0.0, stability_score_thresh=0.0, device="cpu")
     masks = SAMMaskGenerator(cfg, model=tiny_sam())(make_image())
