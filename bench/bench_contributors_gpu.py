@@ -90,47 +90,6 @@ def orbit_cameras(n_views, device, radius=3.0, seed=0):
     return torch.stack(mats).to(device), K[None].repeat(n_views, 1, 1).to(device)
 
 
-# ----------------------------------------------------------------------------- gsplat
-GSPLAT_FWD_SOURCES = ("fully_fused_projection_fwd.cu", "isect_tiles.cu",
-                      "rasterize_to_pixels_fwd.cu", "compute_sh_fwd.cu")
-
-
-def build_gsplat_fwd(build_dir):
-    """Build gsplat's forward kernels with bench/gsplat_fwd_ext.cpp; returns the .so path.
-
-    gsplat's package is located without importing it (importing its backend would start
-    the full build)."""
-    import importlib.util
-    import os
-
-    from torch.utils.cpp_extension import load
-
-    csrc = Path(importlib.util.find_spec("gsplat").submodule_search_locations[0]) / "cuda" / "csrc"
-    os.makedirs(build_dir, exist_ok=True)
-    load(name="gsplat_fwd", sources=[str(csrc / s) for s in GSPLAT_FWD_SOURCES]
-         + [str(Path(__file__).with_name("gsplat_fwd_ext.cpp"))],
-         extra_include_paths=[str(csrc), str(csrc / "third_party" / "glm")],
-         extra_cflags=["-O3"], extra_cuda_cflags=["-O3", "--use_fast_math"],  # as gsplat builds
-         build_directory=str(build_dir), verbose=os.environ.get("LSVDB_CUDA_VERBOSE", "0") == "1")
-    return str(Path(build_dir) / "gsplat_fwd.so")
-
-
-def use_prebuilt_gsplat():
-    """If GSPLAT_PREBUILT_SO names a built gsplat extension, make gsplat import it (gsplat's
-    backend tries `gsplat.csrc` before building). Call before gsplat's first CUDA op."""
-    import importlib.util
-    import os
-
-    path = os.environ.get("GSPLAT_PREBUILT_SO")
-    if not path or "gsplat.csrc" in sys.modules:
-        return
-    name = Path(path).name.split(".")[0]
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    sys.modules["gsplat.csrc"] = module
-
-
 # ----------------------------------------------------------------------------- ops
 class GsplatOps:
     """gsplat 1.4.0's CUDA render and stages, and our kernel."""
@@ -138,7 +97,6 @@ class GsplatOps:
     name = "cuda"
 
     def __init__(self):
-        use_prebuilt_gsplat()
         import gsplat
         from gsplat_patch import _cuda
 
@@ -406,12 +364,7 @@ def main():
     ap.add_argument("--fast-variant", action="store_true",
                     help="also time the kernel built with FMAs and __expf (not exact)")
     ap.add_argument("--build-only", action="store_true", help="build the kernel (and variant), exit")
-    ap.add_argument("--build-gsplat-fwd", metavar="DIR",
-                    help="build gsplat's forward kernels into DIR, print the .so path, exit")
     args = ap.parse_args()
-    if args.build_gsplat_fwd:
-        print(build_gsplat_fwd(args.build_gsplat_fwd))
-        return
     if args.build_only:
         from gsplat_patch import _cuda
 

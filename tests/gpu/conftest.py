@@ -2,31 +2,15 @@
 
 A module that also runs without CUDA (checks of the fallback) sets `RUNS_WITHOUT_CUDA = True`.
 With CUDA present nothing is skipped: a kernel that fails to build must fail the suite.
+On the project's GPU runs a prebuilt gsplat extension is loaded by bench/device/env.sh.
 """
 
-import importlib.util
-import os
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 _HERE = Path(__file__).resolve().parent
-
-
-def _use_prebuilt_gsplat():
-    # bench/gpu_run.sh builds only gsplat's forward kernels (minutes less of a GPU lease) and
-    # names the result here; gsplat's backend imports `gsplat.csrc` before it JIT-builds.
-    path = os.environ.get("GSPLAT_PREBUILT_SO")
-    if path and "gsplat.csrc" not in sys.modules:
-        spec = importlib.util.spec_from_file_location(Path(path).name.split(".")[0], path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        sys.modules["gsplat.csrc"] = module
-
-
-_use_prebuilt_gsplat()
 
 
 def pytest_collection_modifyitems(config, items):
