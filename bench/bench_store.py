@@ -555,17 +555,19 @@ def run_upsert_costs(data, truth, args):
             return st._payload_dicts(A, s, e)
         xyz, rgb = A["xyz"][s:e].tolist(), A["rgb"][s:e].tolist()
         ws, no, lv = A["weight_sum"][s:e].tolist(), A["n_obs"][s:e].tolist(), A["level"][s:e].tolist()
-        if kind == "flat":
-            return [{"x": p[0], "y": p[1], "z": p[2], "r": c[0], "g": c[1], "b": c[2], "weight_sum": w, "n_obs": o,
-                     "level": v} for p, c, w, o, v in zip(xyz, rgb, ws, no, lv)]
+        if kind == "lists":
+            return [{"xyz": p, "rgb": c, "weight_sum": w, "n_obs": o, "level": v}
+                    for p, c, w, o, v in zip(xyz, rgb, ws, no, lv)]
+        if kind == "packed_list":
+            return [{"g": p + c + [w, o, v]} for p, c, w, o, v in zip(xyz, rgb, ws, no, lv)]
         return [{"weight_sum": w, "n_obs": o, "level": v} for w, o, v in zip(ws, no, lv)]  # "filters"
 
     shell = st.EdgeStore.__new__(st.EdgeStore)  # only for its engine config
     shell._qe, shell.config, shell.dim = qe, st.StoreConfig(), emb.shape[1]
     res = {"points": n, "us_per_point": {}}
-    for kind in ("store", "flat", "filters", "none"):
+    for kind in ("store", "lists", "packed_list", "filters", "none"):
         for engine in (True, False):
-            if not engine and kind in ("flat", "filters"):
+            if not engine and kind in ("packed_list", "filters"):
                 continue
             root = Path(tempfile.mkdtemp(prefix="bench_upsert_", dir=args.workdir))
             shard = qe.EdgeShard.create(str(root / "q"), shell._edge_config())
@@ -583,8 +585,9 @@ def run_upsert_costs(data, truth, args):
                                         "cpu": 1e6 * (time.process_time() - c) / n}
             shard.close()
             shutil.rmtree(root, ignore_errors=True)
-    res["layouts"] = {"store": "xyz [3 floats], rgb [3 ints], weight_sum, n_obs, level (what the store writes)",
-                      "flat": "x, y, z, r, g, b, weight_sum, n_obs, level as scalars",
+    res["layouts"] = {"store": "x, y, z, rgb (0xRRGGBB), weight_sum, n_obs, level as scalars (what the store writes)",
+                      "lists": "xyz [3 floats], rgb [3 ints], weight_sum, n_obs, level (the store's first layout)",
+                      "packed_list": "one key: [x, y, z, r, g, b, weight_sum, n_obs, level]",
                       "filters": "weight_sum, n_obs, level only (the fields Qdrant-side filters use)",
                       "none": "no payload"}
     return res

@@ -283,25 +283,6 @@ def cached_semantics2d(config: "LangSplatVDBModelConfig", cameras: Cameras, run_
     return SceneSemantics(view, dim, f"{enc['encoder']}:{enc['model_name']}/{enc['weights']}", level)
 
 
-def stored_embeddings(lifted) -> Tensor:
-    """[N, D] unit rows for the store, one per Gaussian so that point id = Gaussian index.
-
-    Gaussians no mask saw have no embedding, and the store takes no zero rows: they get the
-    opposite of the observed embeddings' mean direction (scoring low for queries that look
-    like the scene) and keep n_obs = 0, which queries exclude with StoreFilter(min_n_obs=1).
-    """
-    emb = lifted.normalized()
-    seen = lifted.observed
-    if bool(seen.all()):
-        return emb
-    mean = emb[seen].mean(0) if bool(seen.any()) else torch.zeros_like(emb[0])
-    if float(mean.norm()) < 1e-6:
-        mean = torch.zeros_like(emb[0])
-        mean[0] = 1.0
-    emb[~seen] = -torch.nn.functional.normalize(mean, dim=0)
-    return emb
-
-
 # ----------------------------------------------------------------------------- config and model
 
 
@@ -585,16 +566,27 @@ def embed_scene(
     provenance = Provenance(
         checkpoint_sha256=fingerprint, encoder_name=semantics.encoder_name, encoder_dim=semantics.dim, frame="capture"
     )
+    seen = lifted.observed
+    if not bool(seen.any()):
+        raise ValueError(f"no Gaussian was seen by any mask of the {cameras.n} training views: nothing to store. "
+                         f"Check that the views show the scene and that the masks are not empty")
     opened = open_store(store_cfg, provenance)
-    opened.populate(
-        stored_embeddings(lifted).cpu().numpy(),
-        xyz=transform.to_capture(gaussians.means).cpu().numpy(),
-        rgb=gaussians.rgb.cpu().numpy(),
-        weight_sum=lifted.weight_sum.cpu().numpy(),
-        n_obs=lifted.n_obs.cpu().numpy(),
-        level=semantics.level,
-        overwrite=True,
-    )
+    try:
+        # Only the Gaussians some mask saw (the others have no embedding), each under its own
+        # id: point id = Gaussian id, so query hits index the model's Gaussians directly.
+        opened.populate(
+            lifted.normalized()[seen].cpu().numpy(),
+            xyz=transform.to_capture(gaussians.means[seen.to(gaussians.means.device)]).cpu().numpy(),
+            rgb=gaussians.rgb[seen.to(gaussians.rgb.device)].cpu().numpy(),
+            weight_sum=lifted.weight_sum[seen].cpu().numpy(),
+            n_obs=lifted.n_obs[seen].cpu().numpy(),
+            level=semantics.level,
+            ids=torch.nonzero(seen).flatten().cpu().numpy(),
+            overwrite=True,
+        )
+    except BaseException:
+        opened.close()
+        raise
     return opened
 
 

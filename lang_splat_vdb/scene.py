@@ -10,9 +10,9 @@ The run folder
       scene.ply           the Gaussians, standard 3DGS PLY, in the model frame (PLY runs;
                           a nerfstudio run reads them from its checkpoint instead)
       store/              the vector store (Qdrant Edge + its IVF index; store.py), unless
-                          lsvdb_run.json names a remote Qdrant. Point id = Gaussian id, all N
-                          of them; Gaussians no mask saw carry n_obs = 0 (and a placeholder
-                          vector, nerfstudio_method.stored_embeddings) and queries skip them
+                          lsvdb_run.json names a remote Qdrant. Point id = Gaussian id, for
+                          the Gaussians some mask saw (the others have no embedding, are not
+                          stored, and queries never return them)
       semantics2d/        cache of the 2D masks and mask embeddings per image
       text_table.npz      (oracle runs only) the phrase -> vector table of their encoder
 
@@ -899,20 +899,22 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
                             frame="capture")
     if own_store:
         shutil.rmtree(store_cfg.path, ignore_errors=True)
-    from lang_splat_vdb.nerfstudio_method import stored_embeddings
     from lang_splat_vdb.reconstruct import apply_map
 
-    xyz = apply_map(frames["model_to_capture"], gaussians.means.detach().cpu().numpy())
+    # Only the Gaussians some mask saw (the others have no embedding), each under its own
+    # id: point id = Gaussian id, as ns-train langsplat-vdb stores them.
+    seen = np.flatnonzero(observed)
+    xyz = apply_map(frames["model_to_capture"], gaussians.means.detach().cpu().numpy()[seen])
     store = open_store(store_cfg, provenance)
     try:
-        # All N Gaussians, point id = Gaussian id, as ns-train langsplat-vdb stores them.
         store.populate(
-            stored_embeddings(lifted).cpu().numpy(),
+            lifted.normalized()[lifted.observed].cpu().numpy(),  # rows in id order, as seen
             xyz=xyz.astype(np.float32),
-            rgb=gaussians.rgb.detach().cpu().numpy(),
-            weight_sum=lifted.weight_sum.cpu().numpy(),
-            n_obs=lifted.n_obs.cpu().numpy(),
+            rgb=gaussians.rgb.detach().cpu().numpy()[seen],
+            weight_sum=lifted.weight_sum.cpu().numpy()[seen],
+            n_obs=lifted.n_obs.cpu().numpy()[seen],
             level=int(config.level),
+            ids=seen,
             overwrite=True,
         )
     finally:

@@ -1,8 +1,10 @@
 """Stage 6, store: the lifted embeddings in a Qdrant collection, and queries against it.
 
 One collection per scene: point id = Gaussian index; vector = the lifted embedding (cosine);
-payload = xyz (capture frame, scene units, 3 floats), rgb (3 integers 0..255), weight_sum,
-n_obs, level. Hits and retrieve() give rgb back as floats in 0..1. The
+payload = the Gaussian's centre x, y, z (capture frame, scene units, floats), rgb (its
+colour as one integer 0xRRGGBB, 8 bits a channel), weight_sum, n_obs, level: flat scalars,
+the cheapest layout for the bindings to convert (see `_payload_dicts`); a Qdrant filter can
+select a box on x, y, z. Hits and retrieve() give xyz [M, 3] and rgb as floats in 0..1. The
 collection records what it was built from (`Provenance`); opening it against another
 checkpoint or encoder is an error.
 
@@ -40,9 +42,12 @@ query and all its negatives), and `populate(..., ids=...)` stores only some Gaus
 (e.g. those a mask saw) under their own indices.
 
 Population time (1M x 512, bench/bench_store.py) is almost all the bindings' conversion of
-each Point to the engine's types (~35 us: ~8 for 512 floats, ~28 for the payload dict) and
-the engine's write (~11 us), on one core, whatever the index; the IVF is built meanwhile on
-the other core from the caller's arrays. Qdrant's own HNSW would add minutes: not built.
+each Point to the engine's types (~23 us: ~8 for 512 floats, ~15 for the payload) and the
+engine's write (~10 us), on one core, whatever the index: the bindings hold the GIL
+throughout (a second upserting thread only adds switching), and a larger batch or
+set_payload afterwards does not help (bench notes in _upsert_batches). The IVF is built
+meanwhile on the other core from the caller's arrays. Qdrant's own HNSW would add minutes:
+not built.
 
 Only one process may open an edge store at a time (Qdrant Edge locks its write-ahead log):
 the viewer, CLI and HTTP service share one open store, or open it read-only
@@ -69,6 +74,7 @@ import numpy as np
 
 FORMAT = "lang-splat-vdb-store/1"
 PAYLOAD_FIELDS = ("xyz", "rgb", "weight_sum", "n_obs", "level")
+PAYLOAD_LAYOUT = 2  # Qdrant payload keys x, y, z, rgb (0xRRGGBB), weight_sum, n_obs, level (1: xyz and rgb as lists)
 _MANIFEST_KEY = "lang_splat_vdb"  # key of our record in a remote collection's metadata
 
 
@@ -227,6 +233,8 @@ class VectorStore(Protocol):
     def score(self, ids: Sequence[int] | np.ndarray, queries: np.ndarray) -> np.ndarray: ...
 
     def count(self) -> int: ...
+
+    def stored_ids(self) -> np.ndarray: ...
 
     def close(self) -> None: ...
 
@@ -437,13 +445,38 @@ def _payload_from_arrays(arrays: dict, rows) -> dict[str, np.ndarray]:
 
 
 def _payload_dicts(arrays: dict, s: int, e: int) -> list[dict]:
-    # Lists of Python scalars: the bindings convert these fastest (see bench notes).
-    xyz = arrays["xyz"][s:e].tolist()
-    rgb = arrays["rgb"][s:e].tolist()
+    """Qdrant payloads of rows [s, e): x, y, z, rgb (0xRRGGBB), weight_sum, n_obs, level.
+
+    Flat scalars because the bindings convert each payload value by trying bool, then
+    unsigned, signed, float, string, list, dict in turn, and every failed try costs ~1 us:
+    an int costs one failure, a float three, a list five before its items. This layout
+    (4 floats and 3 ints) costs ~15 us a point against ~25 us for xyz and rgb as lists
+    (bench_store.py --methods upsert_costs); x, y, z as keys also let Qdrant filter a box.
+    """
+    xyz = arrays["xyz"][s:e]
+    x, y, z = xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist()
+    c = arrays["rgb"][s:e].astype(np.int64)
+    rgb = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).tolist()
     ws = arrays["weight_sum"][s:e].tolist()
     no = arrays["n_obs"][s:e].tolist()
     lv = arrays["level"][s:e].tolist()
-    return [{"xyz": xyz[i], "rgb": rgb[i], "weight_sum": ws[i], "n_obs": no[i], "level": lv[i]} for i in range(e - s)]
+    return [{"x": a, "y": b, "z": cz, "rgb": col, "weight_sum": w, "n_obs": o, "level": v}
+            for a, b, cz, col, w, o, v in zip(x, y, z, rgb, ws, no, lv)]
+
+
+def _decoded_payload(d: dict | None) -> tuple:
+    """(xyz, rgb 0..255, weight_sum, n_obs, level) of one Qdrant payload, in this layout or
+    the first one (xyz and rgb as 3-lists, stores populated before layout 2); NaN / -1 for
+    what is missing."""
+    d = d or {}
+    if "x" in d:
+        xyz = (d["x"], d.get("y", np.nan), d.get("z", np.nan))
+    else:
+        xyz = d.get("xyz", (np.nan,) * 3)
+    c = d.get("rgb", (np.nan,) * 3)
+    if isinstance(c, int):
+        c = ((c >> 16) & 255, (c >> 8) & 255, c & 255)
+    return xyz, c, d.get("weight_sum", np.nan), d.get("n_obs", -1), d.get("level", -1)
 
 
 def _hits_from_points(points, with_payload: bool) -> Hits:
@@ -451,13 +484,13 @@ def _hits_from_points(points, with_payload: bool) -> Hits:
     scores = np.fromiter((p.score for p in points), np.float32, len(points))
     payload = None
     if with_payload:
-        pl = [p.payload or {} for p in points]
+        xyz, rgb, ws, no, lv = zip(*(_decoded_payload(p.payload) for p in points)) if len(points) else ((),) * 5
         payload = {
-            "xyz": np.asarray([d.get("xyz", [np.nan] * 3) for d in pl], np.float32).reshape(-1, 3),
-            "rgb": np.asarray([d.get("rgb", [np.nan] * 3) for d in pl], np.float32).reshape(-1, 3) / 255.0,
-            "weight_sum": np.asarray([d.get("weight_sum", np.nan) for d in pl], np.float32),
-            "n_obs": np.asarray([d.get("n_obs", -1) for d in pl], np.int32),
-            "level": np.asarray([d.get("level", -1) for d in pl], np.int32),
+            "xyz": np.asarray(xyz, np.float32).reshape(-1, 3),
+            "rgb": np.asarray(rgb, np.float32).reshape(-1, 3) / 255.0,
+            "weight_sum": np.asarray(ws, np.float32),
+            "n_obs": np.asarray(no, np.int32),
+            "level": np.asarray(lv, np.int32),
         }
     return Hits(ids, scores, payload)
 
@@ -1104,8 +1137,8 @@ class EdgeStore:
                 raise StoreError(f"{self.root} exists, is not empty and has no manifest.json: not a store (or a damaged "
                                  f"one). Point StoreConfig.path at an empty or new folder.")
             self.manifest = {"format": FORMAT, "provenance": dataclasses.asdict(provenance), "dim": self.dim,
-                             "distance": "cosine", "engine": self._engine_record(), "generation": 0,
-                             "population": None}
+                             "distance": "cosine", "payload_layout": PAYLOAD_LAYOUT, "engine": self._engine_record(),
+                             "generation": 0, "population": None}
             self.shard = qe.EdgeShard.create(str(self.shard_path), self._edge_config())
             _write_json_atomic(self.manifest_path, self.manifest)
 
@@ -1261,8 +1294,13 @@ class EdgeStore:
 
     def _upsert_batches(self, emb, arrays, point_ids, start: int, n: int) -> None:
         """Points [start, n) in batches. Where the time goes (bench_store.py --methods
-        upsert_costs, one core): the bindings' conversion of each Point, ~8 us for its 512
-        floats and ~28 us for its payload dict, then ~11 us in the engine, flushes included."""
+        upsert_costs, CPU per point at 100k): the bindings' conversion of each Point, ~8 us
+        for its 512 floats (a memoryview; a list or an ndarray row costs 20-27 us) and ~15 us
+        for its payload (see _payload_dicts), then ~10 us in the engine, flushes included.
+        Measured and not taken: batches of 16384 (no faster), payload set afterwards with
+        one set_payload per level value (the engine's set_payload costs more than the
+        conversion saved), payload storage in RAM (no faster), upserting from a second
+        thread (the bindings hold the GIL: slower)."""
         qe, c = self._qe, self.config
         bs = max(1, int(c.batch_size))
         flush_every = max(bs, int(c.flush_every))
@@ -1362,12 +1400,8 @@ class EdgeStore:
                     point_ids[i] = int(r.id)
                     v = r.vector[""] if isinstance(r.vector, dict) else r.vector
                     emb[i] = v
-                    p = r.payload
-                    arrays["xyz"][i] = p["xyz"]
-                    arrays["rgb"][i] = p["rgb"]
-                    arrays["weight_sum"][i] = p["weight_sum"]
-                    arrays["n_obs"][i] = p["n_obs"]
-                    arrays["level"][i] = p["level"]
+                    (arrays["xyz"][i], arrays["rgb"][i], arrays["weight_sum"][i], arrays["n_obs"][i],
+                     arrays["level"][i]) = _decoded_payload(r.payload)
                 seen += len(recs)
                 bar.update(len(recs))
                 if offset is None or not recs:
@@ -1478,6 +1512,17 @@ class EdgeStore:
     def count(self) -> int:
         return int(self.shard.count(self._qe.CountRequest(exact=True)))
 
+    def stored_ids(self) -> np.ndarray:
+        """[M] int64, ascending: the Gaussian ids the store holds (read from Qdrant)."""
+        qe = self._qe
+        got, offset = [], None
+        while True:
+            recs, offset = self.shard.scroll(qe.ScrollRequest(offset=offset, limit=65536, with_payload=False,
+                                                              with_vector=False))
+            got.append(np.fromiter((int(r.id) for r in recs), np.int64, len(recs)))
+            if offset is None or not recs:
+                return np.sort(np.concatenate(got))
+
     def info(self) -> dict:
         i = self.shard.info()
         return {"backend": "edge", "path": str(self.root), "points": i.points_count, "segments": i.segments_count,
@@ -1575,6 +1620,10 @@ class ReadOnlyEdgeStore:
     def count(self) -> int:
         return self._index().n
 
+    def stored_ids(self) -> np.ndarray:
+        """As EdgeStore.stored_ids (from the IVF files)."""
+        return np.sort(np.asarray(self._index().ids, np.int64))
+
     def close(self) -> None:
         self._ivf = None
 
@@ -1657,7 +1706,8 @@ class RemoteStore:
                              f"StoreConfig.collection)")
         else:
             self.manifest = {"format": FORMAT, "provenance": dataclasses.asdict(provenance), "dim": self.dim,
-                             "distance": "cosine", "generation": 0, "population": None}
+                             "distance": "cosine", "payload_layout": PAYLOAD_LAYOUT, "generation": 0,
+                             "population": None}
             self._create()
 
     def _call(self, what: str, fn, *args, **kwargs):
@@ -1825,6 +1875,16 @@ class RemoteStore:
 
     def count(self) -> int:
         return int(self._call("count points", self.client.count, self.name, exact=True).count)
+
+    def stored_ids(self) -> np.ndarray:
+        """As EdgeStore.stored_ids."""
+        got, offset = [], None
+        while True:
+            recs, offset = self._call("list the points", self.client.scroll, self.name, offset=offset, limit=65536,
+                                      with_payload=False, with_vectors=False)
+            got.append(np.fromiter((int(r.id) for r in recs), np.int64, len(recs)))
+            if offset is None or not recs:
+                return np.sort(np.concatenate(got))
 
     def info(self) -> dict:
         return {"backend": "remote", "url": self.where, "collection": self.name, "points": self.count(),

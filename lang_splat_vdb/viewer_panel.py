@@ -169,10 +169,11 @@ def open_model_scene(model, run_dir: Optional[Path], *, text_encoder=None, trans
         if prov is not None and dim is not None and int(dim) != int(prov.encoder_dim):
             raise RunError(f"the text encoder gives {dim}-d embeddings but the store holds {prov.encoder_dim}-d ones "
                            f"({prov.encoder_name}); query with the encoder the run was embedded with")
+        # The store holds the Gaussians some mask saw (point id = Gaussian id): at most all of them.
         n_points = int(store.count())
-        if n_points != model.num_points:
+        if n_points > model.num_points:
             raise StoreError(
-                f"the store holds {n_points} Gaussians but the viewer shows {model.num_points}: it was embedded at "
+                f"the store holds {n_points} Gaussians but the viewer shows only {model.num_points}: it was embedded at "
                 f"another state of the scene. Embed this state: {_embed_command(run_dir)} (or wait for the "
                 "training's next embedding)"
             )

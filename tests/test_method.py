@@ -410,9 +410,10 @@ def test_ns_train_ends_with_a_store_that_finds_the_objects(trained_run, scene):
     assert manifest["provenance"]["checkpoint_sha256"] == rec.fingerprint
     store = open_store(StoreConfig(path=run / "store", progress=False), Provenance(**manifest["provenance"]))
     try:
-        assert store.count() == rec.gaussians.n
-        payload = store.retrieve(np.arange(rec.gaussians.n))
-        np.testing.assert_allclose(payload["xyz"], rec.capture_frame_means().numpy(), atol=1e-4)
+        seen = store.stored_ids()  # the Gaussians some mask saw, under their own ids
+        assert 0 < len(seen) <= rec.gaussians.n and store.count() == len(seen)
+        payload = store.retrieve(seen)
+        np.testing.assert_allclose(payload["xyz"], rec.capture_frame_means().numpy()[seen], atol=1e-4)
         gt = json.loads((data / "ground_truth.json").read_text())
         train = [im for i, im in enumerate(gt["images"]) if i % 4 != 0]
         n_obj = len(scene.objects)

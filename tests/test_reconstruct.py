@@ -383,14 +383,16 @@ def test_a_langsplat_vdb_embedding_stores_xyz_in_the_frame_scene_reports(tmp_pat
     manifest = json.loads((run / "store" / "manifest.json").read_text())
     store = open_store(StoreConfig(path=run / "store", progress=False), Provenance(**manifest["provenance"]))
     try:
-        payload = store.retrieve(np.arange(model.num_points))["xyz"]
+        seen = store.stored_ids()  # the Gaussians some mask saw, under their own ids
+        assert 0 < len(seen) <= model.num_points
+        payload = store.retrieve(seen)["xyz"]
     finally:
         store.close()
     with Scene.open(run, encoder=LookupTextEncoder(labels, np.eye(len(labels), dtype=np.float32))) as scene:
-        np.testing.assert_allclose(payload, scene.xyz, atol=1e-4)
+        np.testing.assert_allclose(payload, scene.xyz[seen], atol=1e-4)
         cat = truth.objects[truth.instances("cat")[0]]
         found = scene.query("cat", threshold=0.9)[0].centroid
         assert np.all(found >= cat.box_min.numpy() - 0.05) and np.all(found <= cat.box_max.numpy() + 0.05)
     # And that frame is transforms.json's: the Gaussians sit on sparse_pc.ply's points.
     v = read_ply_vertices(data / "sparse_pc.ply")
-    np.testing.assert_allclose(payload, np.stack([v["x"], v["y"], v["z"]], -1), atol=1e-4)
+    np.testing.assert_allclose(payload, np.stack([v["x"], v["y"], v["z"]], -1)[seen], atol=1e-4)

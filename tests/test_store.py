@@ -185,6 +185,71 @@ def test_filters_match_exact_search_on_the_filtered_set(populated, data, filt):
     assert mask[top.ids].all() and np.isin(want, top.ids).mean() >= 0.9
 
 
+def raw_payloads(kind, store, ids):
+    """The payloads as a Qdrant user reads them, straight from the engine or the server."""
+    if kind == "edge":
+        return {int(r.id): r.payload for r in store.shard.retrieve(list(ids), with_payload=True, with_vector=False)}
+    return {int(r.id): r.payload for r in store.client.retrieve(store.name, list(ids), with_payload=True)}
+
+
+def test_qdrant_holds_the_documented_payload(populated, data):
+    X, _, payload = data
+    kind, store, _ = populated
+    ids = [0, 7, 1500, 2999]
+    raw = raw_payloads(kind, store, ids)
+    for i in ids:
+        p = raw[i]
+        assert set(p) == {"x", "y", "z", "rgb", "weight_sum", "n_obs", "level"}
+        np.testing.assert_allclose([p["x"], p["y"], p["z"]], payload["xyz"][i], rtol=1e-6)
+        r, g, b = (np.rint(payload["rgb"][i] * 255)).astype(int)
+        assert p["rgb"] == (r << 16) | (g << 8) | b  # 0xRRGGBB
+        assert p["n_obs"] == payload["n_obs"][i] and p["level"] == payload["level"][i]
+        assert p["weight_sum"] == pytest.approx(float(payload["weight_sum"][i]), rel=1e-6)
+
+
+def test_a_qdrant_filter_can_select_a_box(tmp_path, data):
+    """x, y, z are payload keys of their own: Qdrant itself answers "Gaussians in this box"."""
+    import qdrant_edge as qe
+
+    X, Q, payload = data
+    with open_store(make_config("edge", tmp_path, index="exact"), PROV) as store:
+        store.populate(X, **payload)
+        box = qe.Filter(must=[qe.FieldCondition(key=k, range=qe.RangeFloat(gte=-0.5, lte=0.5)) for k in "xz"])
+        got = store.shard.query(qe.QueryRequest(limit=N, query=qe.Query.Nearest(Q[0].tolist()), filter=box))
+        inside = np.flatnonzero((np.abs(payload["xyz"][:, [0, 2]]) <= 0.5).all(1))
+        assert len(inside) > 100
+        assert sorted(int(p.id) for p in got) == inside.tolist()
+
+
+def test_a_store_of_the_first_payload_layout_still_reads(tmp_path, data):
+    """Stores populated before layout 2 hold xyz and rgb as 3-lists: retrieve and the IVF
+    rebuilt from Qdrant still read them."""
+    import shutil
+
+    import qdrant_edge as qe
+
+    X, Q, payload = data
+    n = 600
+    cfg = make_config("edge", tmp_path)
+    with open_store(cfg, PROV) as store:
+        store.populate(X[:n], **{k: v[:n] for k, v in payload.items()})
+        rgb8 = np.rint(payload["rgb"][:n] * 255).astype(int)
+        for i in range(n):  # what the first layout wrote
+            old = {"xyz": payload["xyz"][i].tolist(), "rgb": rgb8[i].tolist(),
+                   "weight_sum": float(payload["weight_sum"][i]), "n_obs": int(payload["n_obs"][i]),
+                   "level": int(payload["level"][i])}
+            store.shard.update(qe.UpdateOperation.overwrite_payload([i], old))
+        store.shard.flush()
+        got = store.retrieve([3, 599])
+        np.testing.assert_allclose(got["xyz"], payload["xyz"][[3, 599]], rtol=1e-6)
+        np.testing.assert_allclose(got["rgb"], rgb8[[3, 599]] / 255.0, rtol=1e-6)
+    shutil.rmtree(tmp_path / "store" / "ivf")
+    with open_store(cfg, PROV) as store:
+        (hits,) = store.search(Q[0], limit=20, with_payload=True)
+        np.testing.assert_allclose(hits.payload["xyz"], payload["xyz"][hits.ids], rtol=1e-6)
+        np.testing.assert_array_equal(hits.payload["n_obs"], payload["n_obs"][hits.ids])
+
+
 def test_retrieve_reads_payload_and_vectors_from_qdrant(populated, data):
     X, _, payload = data
     _, store, _ = populated
@@ -242,6 +307,7 @@ def test_populate_with_ids_stores_only_those_gaussians(tmp_path, data):
         sub = {k: v[seen] for k, v in payload.items()}
         store.populate(X[seen], ids=seen, **sub)
         assert store.count() == len(seen)
+        np.testing.assert_array_equal(store.stored_ids(), seen)
         t = thresholds_for(X, Q)[0]
         (hits,) = store.search(Q[0], threshold=t, with_payload=True)
         want, s = exact(X, Q[0], threshold=t, mask=np.isin(np.arange(N), seen))
@@ -384,6 +450,7 @@ def test_a_read_only_store_answers_beside_the_owner(tmp_path, data):
                 np.testing.assert_array_equal(a.payload["xyz"], b.payload["xyz"])
             np.testing.assert_array_equal(reader.score([4, 9], Q), owner.score([4, 9], Q))
             assert reader.count() == N
+            np.testing.assert_array_equal(reader.stored_ids(), np.arange(N))
             filt = StoreFilter(level=1)
             np.testing.assert_array_equal(reader.search(Q[0], limit=9, filter=filt)[0].ids,
                                           owner.search(Q[0], limit=9, filter=filt)[0].ids)
