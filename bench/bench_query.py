@@ -205,16 +205,27 @@ def bench_in_process(n: int, run: Path, args) -> dict:
     exact = Scene(scene.run_dir, scene.info, scene.gaussians, ExactNumpyStore(data["X"], np.maximum(data["n_obs"], 1)),
                   scene.embedder)
     phrases = [PHRASE.format(i) for i in range(len(Q))]
-    for i in range(len(Q)):  # warm both paths (pages of the index and of X)
-        scene.answer(phrases[i], float(thresholds[i]))
-        exact.answer(phrases[i], float(thresholds[i]))
+    from lang_splat_vdb.store import IvfIndex
+
+    scan_fraction = IvfIndex.full_scan_fraction
+    # "store_gather": the same store with its full scan switched off (the IVF always gathers
+    # its candidate rows), the read path before the scan existed.
+    contenders = [("store", scene, scan_fraction), ("exact", exact, scan_fraction)]
+    if args.compare_gather:
+        contenders.insert(1, ("store_gather", scene, np.inf))
+    for i in range(len(Q)):  # warm every path (pages of the index and of X)
+        for _, sc, frac in contenders:
+            IvfIndex.full_scan_fraction = frac
+            sc.answer(phrases[i], float(thresholds[i]))
     load0 = list(os.getloadavg())
-    rows = {"store": [], "exact": []}
+    rows = {name: [] for name, _, _ in contenders}
     agree = []
     for r in range(args.rounds):
         for i in range(len(Q)):
             pair = {}
-            for name, sc in (("store", scene), ("exact", exact)) if (r + i) % 2 == 0 else (("exact", exact), ("store", scene)):
+            k = (r + i) % len(contenders)
+            for name, sc, frac in contenders[k:] + contenders[:k]:
+                IvfIndex.full_scan_fraction = frac
                 t, c = time.perf_counter(), time.process_time()
                 ans = sc.answer(phrases[i], float(thresholds[i]))
                 wall, cpu = 1e3 * (time.perf_counter() - t), 1e3 * (time.process_time() - c)
@@ -225,7 +236,11 @@ def bench_in_process(n: int, run: Path, args) -> dict:
                 pair[name] = ans
             if r == 0:
                 a, b = pair["store"].matches[phrases[i]][0], pair["exact"].matches[phrases[i]][0]
+                # Beyond the store's bfloat16 rounding of the residuals (~1e-3): misses that are not
+                # a rounding of the threshold but the index's.
+                clear = b[pair["exact"].matches[phrases[i]][1] >= thresholds[i] + 2e-3]
                 agree.append({"recall": float(np.isin(b, a).mean()) if len(b) else 1.0,
+                              "recall_clear": float(np.isin(clear, a).mean()) if len(clear) else 1.0,
                               "objects_store": len(pair["store"].objects), "objects_exact": len(pair["exact"].objects),
                               "best_centroid_gap": float(np.linalg.norm(pair["store"].objects[0].centroid
                                                                         - pair["exact"].objects[0].centroid))
@@ -242,9 +257,14 @@ def bench_in_process(n: int, run: Path, args) -> dict:
             **{f"{k}_p99": pct([x[k] for x in rs], 99) for k in ("no_text_ms", "search", "localize")},
             "no_text_ms_all": [round(x["no_text_ms"], 3) for x in rs],
         }
+    IvfIndex.full_scan_fraction = scan_fraction
+    out["full_scan_fraction"] = scan_fraction
     out["ratio_p50_exact_over_store"] = out["exact"]["no_text_ms_p50"] / out["store"]["no_text_ms_p50"]
+    if "store_gather" in out:
+        out["ratio_p50_gather_over_store"] = out["store_gather"]["no_text_ms_p50"] / out["store"]["no_text_ms_p50"]
     out["agreement"] = {"recall_median": float(np.median([a["recall"] for a in agree])),
                         "recall_min": float(np.min([a["recall"] for a in agree])),
+                        "recall_clear_min": float(np.min([a["recall_clear"] for a in agree])),
                         "best_centroid_gap_max_m": max((a["best_centroid_gap"] or 0.0) for a in agree),
                         "same_object_count": int(sum(a["objects_store"] == a["objects_exact"] for a in agree)),
                         "of": len(agree)}
@@ -253,8 +273,166 @@ def bench_in_process(n: int, run: Path, args) -> dict:
           f"store p50 {s['no_text_ms_p50']:.1f} ms (search {s['search_p50']:.1f} + localize {s['localize_p50']:.1f}), "
           f"p99 {s['no_text_ms_p99']:.1f}; exact numpy p50 {e['no_text_ms_p50']:.1f} (search {e['search_p50']:.1f}), "
           f"p99 {e['no_text_ms_p99']:.1f}; process CPU p50 {s['cpu_ms_p50']:.1f} vs {e['cpu_ms_p50']:.1f} ms; recall "
-          f"{out['agreement']['recall_median']:.4f}; load {load0[0]:.1f}", flush=True)
+          f"{out['agreement']['recall_median']:.4f} (min {out['agreement']['recall_min']:.4f}; of matches 2e-3 clear of "
+          f"the threshold, min {out['agreement']['recall_clear_min']:.4f}); load {load0[0]:.1f}", flush=True)
+    if "store_gather" in out:
+        g = out["store_gather"]
+        print(f"    store without the full scan (always gathering): p50 {g['no_text_ms_p50']:.1f} ms (search "
+              f"{g['search_p50']:.1f}), p99 {g['no_text_ms_p99']:.1f}; gather / store p50 "
+              f"{out['ratio_p50_gather_over_store']:.2f}", flush=True)
     exact.store = None
+    scene.close()
+    return out
+
+
+def candidate_fraction(ivf, q, t: float, margin: float) -> float:
+    """Share of the index's rows that the IVF bound leaves to score for threshold t (as
+    IvfIndex._above counts them, before merging runs)."""
+    ub = ivf.centroids @ q + margin * ivf.radius + 4e-3
+    cl = np.flatnonzero(ub >= t)
+    need = (t - ivf.centroids[cl] @ q) / margin
+    rows = 0
+    for c, nd in zip(cl, need):  # norms decrease within a cluster
+        seg = ivf.norms[ivf.offsets[c]:ivf.offsets[c + 1]]
+        rows += int(np.searchsorted(-seg, -nd, side="right"))
+    return rows / ivf.n
+
+
+def bench_crossover(n: int, run: Path, args) -> dict:
+    """Where a full scan of the IVF's rows in order beats gathering the candidate rows:
+    threshold searches matching 1k .. 30% of the Gaussians, each timed both ways
+    (IvfIndex.full_scan_fraction forced to 0 and to infinity), interleaved, with the
+    Scene's filter (n_obs >= 1). The time ratio is reported against the candidate share."""
+    import bench_store
+
+    from lang_splat_vdb.store import IvfIndex, StoreFilter
+
+    data = bench_store.cached_data(n, args.seed, Path(args.cache))
+    Q = np.asarray(data["Q"], np.float32)[: args.crossover_queries]
+    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
+    targets = [k for k in (1_000, 1_500, 2_000, 3_000, 5_000, 10_000, 30_000, 100_000, 300_000) if k <= 0.3 * n]
+    thr = {k: query_thresholds(data["X"], Q, k)[0] for k in targets}
+    del data
+    ivf = IvfIndex(run / "store" / "ivf")
+    margin, filt = float(ivf.meta["margin"]), StoreFilter(min_n_obs=1)
+    load0 = list(os.getloadavg())
+    points = []
+    for k in targets:
+        for j in range(len(Q)):
+            t = float(thr[k][j])
+            ms = {"gather": [], "scan": []}
+            for rep in range(args.crossover_repeats + 1):
+                for way in (("gather", "scan") if (rep + j) % 2 == 0 else ("scan", "gather")):
+                    ivf.full_scan_fraction = np.inf if way == "gather" else 0.0
+                    t0 = time.perf_counter()
+                    (rows, _), = ivf.search(Q[j:j + 1], [t], [None], filt, margin)
+                    if rep:  # the first round warms the pages
+                        ms[way].append(1e3 * (time.perf_counter() - t0))
+            points.append({"matches_target": k, "matches": len(rows), "candidates": candidate_fraction(ivf, Q[j], t, margin),
+                           "gather_ms": float(np.median(ms["gather"])), "scan_ms": float(np.median(ms["scan"]))})
+    ivf.full_scan_fraction = IvfIndex.full_scan_fraction
+    by_target = []
+    for k in targets:
+        ps = [p for p in points if p["matches_target"] == k]
+        by_target.append({"matches_target": k, "candidates_median": float(np.median([p["candidates"] for p in ps])),
+                          "gather_ms_p50": float(np.median([p["gather_ms"] for p in ps])),
+                          "scan_ms_p50": float(np.median([p["scan_ms"] for p in ps])),
+                          "gather_over_scan_p50": float(np.median([p["gather_ms"] / p["scan_ms"] for p in ps]))})
+        b = by_target[-1]
+        print(f"  crossover n={n:,}, ~{k:,} matches: candidates {b['candidates_median']:.3f} of the rows, gather "
+              f"{b['gather_ms_p50']:.1f} ms, full scan {b['scan_ms_p50']:.1f} ms (ratio {b['gather_over_scan_p50']:.2f})",
+              flush=True)
+    # The share of candidate rows above which scanning wins: the first match count whose
+    # median ratio passes 1, interpolated between it and the one before on the candidates.
+    cross = None
+    for a, b in zip(by_target, by_target[1:]):
+        if a["gather_over_scan_p50"] < 1 <= b["gather_over_scan_p50"]:
+            w = (1 - a["gather_over_scan_p50"]) / (b["gather_over_scan_p50"] - a["gather_over_scan_p50"])
+            cross = a["candidates_median"] + w * (b["candidates_median"] - a["candidates_median"])
+            break
+    print(f"  crossover n={n:,}: scanning wins above ~{cross:.2f} of the rows" if cross is not None else
+          f"  crossover n={n:,}: no crossing within the match counts tried", flush=True)
+    return {"n": n, "margin": margin, "chosen_full_scan_fraction": IvfIndex.full_scan_fraction, "crossover": cross,
+            "by_target": by_target,
+            "points": points, "load_avg_start": load0, "load_avg_end": list(os.getloadavg())}
+
+
+def relevancy_by_intersection(store, q, N, threshold: float, temperature: float, filt):
+    """The relevancy search before `store.score` was used (the baseline): one threshold
+    search per negative n along q - n, the matches being the Gaussians every search found,
+    with their relevancy from the searches' own scores. Returns (ids, relevancy)."""
+    margin = np.log(threshold / (1 - threshold)) / temperature
+    D = q[None] - N
+    norms = np.linalg.norm(D, axis=1)
+    hits = store.search(D / norms[:, None], threshold=[float(np.clip(margin / v, -1, 1)) for v in norms], filter=filt)
+    ids, m = np.asarray(hits[0].ids, np.int64), np.asarray(hits[0].scores, np.float64) * norms[0]
+    order = np.argsort(ids, kind="stable")
+    ids, m = ids[order], m[order]
+    for h, v in zip(hits[1:], norms[1:]):
+        ids, a, b = np.intersect1d(ids, np.asarray(h.ids, np.int64), assume_unique=True, return_indices=True)
+        m = np.minimum(m[a], np.asarray(h.scores, np.float64)[b] * v)
+    rel = 1 / (1 + np.exp(-temperature * m))
+    keep = rel >= threshold
+    return ids[keep], rel[keep]
+
+
+def bench_relevancy(n: int, run: Path, args) -> dict:
+    """LERF relevancy mode, the store search alone (no clustering): `search_text` (one
+    search along q minus the closest negative, then `store.score` of its candidates against
+    the query and every negative) against the baseline `relevancy_by_intersection` (one
+    search per negative), interleaved, at relevancy thresholds 0.5 (the default) and 0.6.
+    The negatives are the last 4 of bench_store's 20 text-like queries (phrases of other
+    objects: a generic "object" would be the text direction alone, which these synthetic
+    embeddings all lean to, so nothing would pass 0.5); the queries are the first ones.
+    About 4% of the Gaussians reach 0.5."""
+    import bench_store
+
+    from lang_splat_vdb.query import RELEVANCY_TEMPERATURE, LookupTextEncoder, TextEmbedder, search_text
+    from lang_splat_vdb.scene import Scene
+    from lang_splat_vdb.store import StoreFilter
+
+    data = bench_store.cached_data(n, args.seed, Path(args.cache))
+    N = np.asarray(data["Q"], np.float32)[-4:]
+    Q = np.asarray(data["Q"], np.float32)[: min(args.relevancy_queries, len(data["Q"]) - 4)]
+    del data
+    neg_names = [f"negative {k}" for k in range(len(N))]
+    phrases = [PHRASE.format(i) for i in range(len(Q))]
+    embedder = TextEmbedder(LookupTextEncoder(phrases + neg_names, np.concatenate([Q, N]), model_name="bench"))
+    scene = Scene.open(run, read_only=False)
+    store, filt = scene.store, StoreFilter(min_n_obs=1)
+    out = {"n": n, "queries": len(Q), "rounds": args.relevancy_rounds, "load_avg_start": list(os.getloadavg()),
+           "by_threshold": []}
+    for r in args.relevancy_thresholds:
+        ms = {"score": [], "intersection": []}
+        matches, agree = [], []
+        for rnd in range(args.relevancy_rounds + 1):
+            for i in range(len(Q)):
+                got = {}
+                for way in (("score", "intersection") if (rnd + i) % 2 == 0 else ("intersection", "score")):
+                    t = time.perf_counter()
+                    if way == "score":
+                        m = search_text(store, embedder, phrases[i], mode="relevancy", threshold=r, negatives=neg_names,
+                                        filter=filt).matches[0]
+                        got[way] = m.ids
+                    else:
+                        got[way] = relevancy_by_intersection(store, Q[i] / np.linalg.norm(Q[i]), N, r,
+                                                             RELEVANCY_TEMPERATURE, filt)[0]
+                    if rnd:  # round 0 warms the pages
+                        ms[way].append(1e3 * (time.perf_counter() - t))
+                if rnd == 1:
+                    a, b = set(got["score"].tolist()), set(got["intersection"].tolist())
+                    matches.append(len(a))
+                    agree.append(len(a & b) / max(len(a | b), 1))
+        row = {"threshold": r, "matches_median": int(np.median(matches)), "same_matches_min": float(np.min(agree)),
+               **{f"{w}_ms_p50": pct(v, 50) for w, v in ms.items()}, **{f"{w}_ms_p99": pct(v, 99) for w, v in ms.items()}}
+        row["ratio_p50_intersection_over_score"] = row["intersection_ms_p50"] / row["score_ms_p50"]
+        out["by_threshold"].append(row)
+        print(f"  relevancy n={n:,}, threshold {r}: ~{row['matches_median']:,} matches; search + score p50 "
+              f"{row['score_ms_p50']:.1f} ms (p99 {row['score_ms_p99']:.1f}), one search per negative p50 "
+              f"{row['intersection_ms_p50']:.1f} ms (p99 {row['intersection_ms_p99']:.1f}); ratio "
+              f"{row['ratio_p50_intersection_over_score']:.2f}; same matches (Jaccard) >= {row['same_matches_min']:.4f}",
+              flush=True)
+    out["load_avg_end"] = list(os.getloadavg())
     scene.close()
     return out
 
@@ -288,6 +466,12 @@ def bench_text(args) -> dict:
 
 
 # ----------------------------------------------------------------------------- HTTP
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds a process has used (all its threads), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def free_port() -> int:
@@ -387,9 +571,18 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
                 for clients in args.clients:
                     before = httpx.get(url + "/health").json()
                     load0 = list(os.getloadavg())
+                    # Where the machine's time goes: the service's CPU and this process's (the
+                    # clients'), per answered request, beside the wall time of the phase.
+                    srv0, cli0 = cpu_seconds(proc.pid), time.process_time()
                     ph = asyncio.run(_load(url, clients, args.http_seconds, thresholds, counter))
+                    srv1, cli1 = cpu_seconds(proc.pid), time.process_time()
                     after = httpx.get(url + "/health").json()
                     ph["load_avg_start"], ph["load_avg_end"] = load0, list(os.getloadavg())
+                    done = max(ph["requests"] - ph["failed"], 1)
+                    ph["server_cpu_ms_per_request"] = 1e3 * (srv1 - srv0) / done
+                    ph["client_cpu_ms_per_request"] = 1e3 * (cli1 - cli0) / done
+                    ph["server_cores_busy"] = (srv1 - srv0) / ph["seconds"]
+                    ph["client_cores_busy"] = (cli1 - cli0) / ph["seconds"]
                     calls = after["search_calls"] - before["search_calls"]
                     ph["store_calls_per_search"] = (after["store_search_calls"] - before["store_search_calls"]) / calls \
                         if calls and batch else 1.0
@@ -399,7 +592,10 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
                           f"{ph['seconds']:.0f} s: {ph['requests']} requests, {ph['failed']} failed, p50 "
                           f"{ph['p50_ms']:.1f} ms, p99 {ph['p99_ms']:.1f} ms, {ph['throughput_rps']:.1f} req/s (server: "
                           f"search {ph['server_search_p50_ms']:.1f}, localize {ph['server_localize_p50_ms']:.1f}; store "
-                          f"calls per search {ph['store_calls_per_search']:.2f}); load {load0[0]:.1f}", flush=True)
+                          f"calls per search {ph['store_calls_per_search']:.2f}); CPU per request: service "
+                          f"{ph['server_cpu_ms_per_request']:.1f} ms, clients {ph['client_cpu_ms_per_request']:.1f} ms "
+                          f"({ph['server_cores_busy']:.2f} + {ph['client_cores_busy']:.2f} cores busy); load {load0[0]:.1f}",
+                          flush=True)
             finally:
                 proc.terminate()
                 try:
@@ -421,6 +617,8 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
                 "throughput_rps": len(ms) / secs, "p50_ms": pct(ms, 50), "p90_ms": pct(ms, 90), "p99_ms": pct(ms, 99),
                 "max_ms": max(ms) if ms else float("nan"),
                 "store_calls_per_search": float(np.mean([r["store_calls_per_search"] for r in runs])),
+                **{k: float(np.mean([r[k] for r in runs])) for k in ("server_cpu_ms_per_request",
+                   "client_cpu_ms_per_request", "server_cores_busy", "client_cores_busy")},
                 "load_avg_start": [r["load_avg_start"] for r in runs], "runs": [
                     {k: v for k, v in r.items() if k != "ms"} for r in runs], "ms": ms,
             })  # fmt: skip
@@ -500,7 +698,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--http-repeats", type=int, default=2, help="services started per setting, in turn")
     ap.add_argument("--serve-args", default="", help="extra `lsvdb serve` flags")
     ap.add_argument("--batch", default="on,off", help="shared searches in the service (LSVDB_SERVE_BATCH): on, off or both")
-    ap.add_argument("--skip", default="", help="parts to skip: text, in_process, http")
+    ap.add_argument("--skip", default="", help="parts to skip: text, crossover, relevancy, in_process, http")
+    ap.add_argument("--relevancy-queries", type=int, default=8)
+    ap.add_argument("--relevancy-rounds", type=int, default=2)
+    ap.add_argument("--relevancy-thresholds", default="0.5,0.6", type=lambda v: [float(x) for x in v.split(",")])
+    ap.add_argument("--crossover-queries", type=int, default=8, help="queries per match count in the crossover part")
+    ap.add_argument("--crossover-repeats", type=int, default=3)
+    ap.add_argument("--no-compare-gather", dest="compare_gather", action="store_false",
+                    help="in process, leave out the store with its full scan off")
     ap.add_argument("--threads", type=int, default=2, help="torch / BLAS threads of this process (the baseline's)")
     ap.add_argument("--cache", default=os.environ.get("LSVDB_BENCH_CACHE", "/tmp/lsvdb_bench_cache"),
                     help="bench_store.py's embedding cache")
@@ -541,6 +746,12 @@ def main(argv=None) -> dict:
     if "text" not in skip:
         print("text embedding (reported apart):", flush=True)
         result["text_embedding"] = bench_text(args)
+    if "crossover" not in skip:
+        print("IVF: gathering candidate rows vs scanning every row:", flush=True)
+        result["crossover"] = [bench_crossover(n, runs[n], args) for n in sizes]
+    if "relevancy" not in skip:
+        print("LERF relevancy, store search only:", flush=True)
+        result["relevancy"] = [bench_relevancy(n, runs[n], args) for n in sizes]
     if "in_process" not in skip:
         print("in process, Scene.answer:", flush=True)
         for n in sizes:

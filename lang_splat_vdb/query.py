@@ -16,14 +16,16 @@ softmax(T * [a, b])[0] = sigmoid(T * (a - b)), so
 
     relevancy(e) = sigmoid(T * min_n (q - n) . e)
 
-and relevancy(e) >= r exactly when (q - n) . e >= logit(r) / T for every negative n. Each
-of those is a threshold search of the store with the vector d_n = q - n (the store
-normalises queries, so the threshold is logit(r) / (T |d_n|)); the matches are the Gaussians
-found by every one of them, and their scores come out of the same searches. Nothing but
-`store.search` is needed (no vectors are read back), it is exact, and it works against a
-remote Qdrant as well. It costs one search per negative, each returning a half-space of the
-scene at low thresholds: r = 0.5 is d_n . e >= 0, often a large part of the scene; see the
-figures in the module's report before using it on a million Gaussians.
+and relevancy(e) >= r exactly when (q - n) . e >= logit(r) / T for every negative n. So
+for any one negative n, the threshold search of the store along d = q - n (the store
+normalises queries, so its threshold is logit(r) / (T |d|)) returns every match, and some
+Gaussians that fail another negative. The search uses the negative closest to the query
+(the shortest d: the highest threshold, most often the fewest candidates); then
+`store.score` gives each candidate's cosine to q and to every negative in one call, and
+the relevancy formula itself decides. Exact (as exact as the store's search and scores),
+no vectors read back, and it works against a remote Qdrant as well. At r = 0.5 the search
+is d . e >= 0, a half-space that can hold much of the scene: the store then scans all its
+rows (see IvfIndex.full_scan_fraction) and `score` reads the candidates' rows once.
 
 Composite queries (`parse_query`):
 - "mug; kettle": several positives in one call, one set of matches (and objects) each.
@@ -454,43 +456,41 @@ def _relevancy_matches(store, parts, vec, negatives, threshold, limit, temperatu
         margin = np.inf
     else:
         margin = math.log(threshold / (1.0 - threshold)) / temperature
-    vectors, thresholds, jobs = [], [], []  # jobs: (part index, |d|)
-    capped = [False] * len(parts)  # a negative that embeds like the query caps relevancy at 0.5
-    for i, p in enumerate(parts):
+    # One search per positive, along d = q - n for its closest negative n: relevancy >= r
+    # needs d . e >= margin, so every match is among the candidates it returns; the
+    # closest negative gives the shortest d, the highest cosine threshold margin / |d| and
+    # so (most often) the fewest candidates. The candidates' exact relevancy then comes
+    # from their cosines to q and every negative, in one `store.score` call.
+    plans, vectors, thresholds = [], [], []
+    for p in parts:
         q = vec[p.positive]
         # A negative spelled like the query would score 0.5 everywhere: it is skipped.
-        for n in dict.fromkeys(tuple(negatives) + p.excluded):
-            if n.strip().lower() == p.positive.lower():
-                continue
-            d = q - vec[n]
-            norm = float(np.linalg.norm(d))
-            if norm < 1e-6:
-                capped[i] = True
-                continue
-            vectors.append(d / norm)
-            # (q - n) . e >= margin  <=>  cos(d, e) >= margin / |d|; |cos| <= 1 bounds it.
-            thresholds.append(float(np.clip(margin / norm, -1.0, 1.0)) if np.isfinite(margin) else float(np.sign(margin)))
-            jobs.append((i, norm))
-    hits = store.search(np.stack(vectors), threshold=thresholds, filter=filt) if vectors else []
-    per_part: dict[int, list] = {i: [] for i in range(len(parts))}
-    for (i, norm), h in zip(jobs, hits):
-        per_part[i].append((np.asarray(h.ids, np.int64), np.asarray(h.scores, np.float64) * norm))
-    out = []
-    for i, p in enumerate(parts):
-        lists = per_part[i]
-        if not lists or margin == np.inf or (capped[i] and threshold > 0.5):
-            ids, score = np.empty(0, np.int64), np.empty(0)
+        negs = [n for n in dict.fromkeys(tuple(negatives) + p.excluded) if n.strip().lower() != p.positive.lower()]
+        N = np.stack([vec[n] for n in negs]) if negs else np.zeros((0, len(q)), np.float32)
+        d_norm = np.linalg.norm(q[None] - N, axis=1)
+        # a negative that embeds like the query caps relevancy at 0.5 (its softmax is even)
+        capped = bool((d_norm < 1e-6).any())
+        if margin == np.inf or (capped and threshold > 0.5) or not negs:
+            plans.append((N, None))
+            continue
+        far = np.flatnonzero(d_norm >= 1e-6)
+        if len(far) == 0 or margin == -np.inf:  # nothing to cut on: every Gaussian is a candidate
+            d, cut = q, -1.0
         else:
-            ids, m = lists[0]
-            order = np.argsort(ids, kind="stable")
-            ids, m = ids[order], m[order]
-            for other_ids, other_m in lists[1:]:
-                ids, a, b = np.intersect1d(ids, other_ids, assume_unique=True, return_indices=True)
-                m = np.minimum(m[a], other_m[b])
-            score = 1.0 / (1.0 + np.exp(-temperature * m))
-            if capped[i]:
-                score = np.minimum(score, 0.5)
-            keep = score >= threshold
+            k = far[np.argmin(d_norm[far])]
+            d, cut = (q - N[k]) / d_norm[k], float(np.clip(margin / d_norm[k], -1.0, 1.0))
+        plans.append((N, len(vectors)))
+        vectors.append(d)
+        thresholds.append(cut)
+    hits = store.search(np.stack(vectors), threshold=thresholds, filter=filt) if vectors else []
+    out = []
+    for p, (N, j) in zip(parts, plans):
+        ids, score = np.empty(0, np.int64), np.empty(0)
+        if j is not None and len(hits[j]):
+            ids = np.asarray(hits[j].ids, np.int64)
+            S = store.score(ids, np.concatenate([vec[p.positive][None], N]))  # [M, 1 + K] cosines
+            score = relevancy(S[:, 0], S[:, 1:], temperature)
+            keep = np.flatnonzero(score >= threshold)
             ids, score = ids[keep], score[keep]
         order = np.argsort(-score, kind="stable")
         if limit is not None:

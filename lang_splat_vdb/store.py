@@ -798,7 +798,7 @@ class IvfIndex:
     """A loaded IVF index (see build_ivf). Searches are read-only and thread-safe.
 
     Score of a row: q . mean (float32) + q . residual (bfloat16 inputs, float32 sums,
-    bfloat16 output: error <= 2^-9 |q . residual|, ~1e-4 at 512-d; rows within that of the
+    bfloat16 output: error <= 2^-8 (|q . residual| + |residual|), ~1e-4 at 512-d; rows within that of the
     cut-off are rescored with float32 outputs). A row is scored only if its bound
     q . mean + margin * |residual| reaches the floor (threshold, or the k-th best so far);
     margin < 1 makes this a statistical bound, not Cauchy-Schwarz: residuals of unrelated
@@ -807,6 +807,8 @@ class IvfIndex:
 
     merge_gap = 32  # score up to this many unneeded rows rather than split a run
     parallel_rows = 32768  # below this many rows, thread hand-off costs more than it saves
+    full_scan_fraction = 0.3  # more candidate rows than this share of all: score every row in order (_scan)
+    scan_rows = 16384  # rows per matrix product of _scan
 
     def __init__(self, folder: Path):
         import torch
@@ -877,12 +879,14 @@ class IvfIndex:
         rows_sorted = rows[by_row]
         clusters, inverse = np.unique(self.row_cluster[rows_sorted], return_inverse=True)
         mean_scores = self.centroids[clusters] @ Q.T  # [C, M]
-        Qt = torch.from_numpy(np.ascontiguousarray(Q.T, np.float32))
-        step = 8192
+        Qt = np.ascontiguousarray(Q.T, np.float32)
+        bits = self.residuals.view(torch.int16).numpy().view(np.uint16)
+        step = 4096
 
         def block(a: int) -> None:
-            r = torch.from_numpy(rows_sorted[a:a + step])
-            res = (self.residuals.index_select(0, r).float() @ Qt).numpy()
+            # bfloat16 -> float32 is the bits shifted up 16: exact, and ~3x faster here than
+            # torch's conversion (measured on 10-50% of 100k rows, 5 queries)
+            res = (bits[rows_sorted[a:a + step]].astype(np.uint32) << 16).view(np.float32) @ Qt
             out[by_row[a:a + step]] = res + mean_scores[inverse[a:a + step]]
 
         starts = range(0, len(rows), step)
@@ -928,20 +932,27 @@ class IvfIndex:
                     for a, b in zip(cuts[:-1], cuts[1:])]
             cs_b = np.concatenate([f.result() for f in futs])
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
+        # Threshold queries whose candidates cover much of the index are scored by one scan
+        # of every row for all of them: a pass costs about the same for 1 or 8 queries.
+        found = {j: self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True)
+                 for j in range(Q.shape[0]) if limits[j] is None}
+        wide = [j for j, f in found.items() if f is None]
+        if wide:
+            found.update(zip(wide, self._scan(Q[wide], [float(thresholds[j]) for j in wide], filt)))
         out = []
         for j in range(Q.shape[0]):
             q = Q[j]
             thr, lim = thresholds[j], limits[j]
             ub = ub_all[:, j]
             if lim is None:
-                rows, sc, rs = self._above(q, ub, float(thr), margin, filt)
+                rows, sc, err = found[j]
                 cut = float(thr)
             else:
-                rows, sc, rs = self._top(q, ub, cs_b[:, j], -np.inf if thr is None else float(thr), int(lim), margin, filt)
+                rows, sc, err = self._top(q, ub, cs_b[:, j], -np.inf if thr is None else float(thr), int(lim), margin, filt)
                 cut = float(np.partition(sc, len(sc) - lim)[len(sc) - lim]) if len(sc) > lim else -np.inf
-            # Scores within bfloat16 rounding of the cut-off are recomputed with float32
-            # outputs, so that membership does not hinge on a rounding error.
-            border = np.flatnonzero(np.abs(sc - cut) <= _bf16_err(rs))
+            # Scores within their bfloat16 error of the cut-off are recomputed with a float32
+            # query and outputs, so that membership does not hinge on a rounding error.
+            border = np.flatnonzero(np.abs(sc - cut) <= err)
             if len(border):
                 sc[border] = self._exact(rows[border], q)
             keep = np.flatnonzero(sc >= (-np.inf if thr is None else float(thr)))
@@ -967,19 +978,37 @@ class IvfIndex:
         # give a provisional k-th score close to the true one.
         order = np.argsort(-cs_b, kind="stable")
         take = order[: int(np.searchsorted(np.cumsum(self.sizes[order]), 2 * k)) + 1]
-        rows, sc, _ = self._above(q, ub, floor, margin, filt, clusters=take)
-        sc_ok = sc[sc >= floor]
+        rows, sc, err = self._above(q, ub, floor, margin, filt, clusters=take)
+        # k-th of the scores' lower bounds: a score that rounded up must not lift the floor
+        # above rows that tie with it (identical embeddings have no residual to lean on).
+        sc_ok = (sc - err)[sc >= floor]
         if len(sc_ok) >= k:
-            t1 = float(np.partition(sc_ok, len(sc_ok) - k)[len(sc_ok) - k])
+            t1 = max(float(np.partition(sc_ok, len(sc_ok) - k)[len(sc_ok) - k]), floor)
         else:  # a selective filter: fall back to everything above the floor
             t1 = floor
         if t1 == -np.inf:
             t1 = float(np.min(ub)) - 1.0  # every bound passes: scan everything
-        return self._above(q, ub, t1, margin, filt)
+        rows2, sc2, err2 = self._above(q, ub, t1, margin, filt)
+        # Rows the first pass scored stay, also where the (statistical) bound of the second
+        # skips them: rows of one object in a mixed cluster lean towards its query.
+        extra = ~np.isin(rows, rows2) & (sc >= t1 - err)
+        return (np.concatenate([rows2, rows[extra]]), np.concatenate([sc2, sc[extra]]),
+                np.concatenate([err2, err[extra]]))
 
-    def _above(self, q, ub, t: float, margin: float, filt, clusters=None):
-        """Rows whose bound reaches t (or every row of `clusters`), scored; returns those
-        with score >= t less the bfloat16 rounding of their residual score."""
+    def _above(self, q, ub, t: float, margin: float, filt, clusters=None, defer_scan: bool = False):
+        """Rows whose bound reaches t (or every row of `clusters`), scored; returns
+        (rows, scores, error bounds) of those with score >= t less its error bound.
+
+        The residual score q . r is a bfloat16 product: the query rounded to bfloat16
+        (relative error <= 2^-8 a component, so <= 2^-8 |r| in all: Cauchy-Schwarz) and the
+        output rounded (<= 2^-8 |q . r|); float32 sums. `_search` rescores the rows within
+        that bound of its cut-off with `_exact`.
+
+        When the rows to score (threshold search) are more than `full_scan_fraction` of the
+        index, gathering them costs more than reading every row in order: the answer then
+        comes from `_scan` (every row scored, so nothing the bound would skip is missed), or
+        is None with defer_scan (the caller scans several queries at once).
+        """
         import torch
 
         cl = np.flatnonzero(ub >= t) if clusters is None else np.sort(clusters)
@@ -1019,6 +1048,8 @@ class IvfIndex:
         run_s = np.concatenate([s[:1], s[brk + 1]])
         run_e = np.concatenate([e[brk], e[-1:]])
         lens = run_e - run_s
+        if clusters is None and int(lens.sum()) > self.full_scan_fraction * self.n:
+            return None if defer_scan else self._scan(q[None], [t], filt)[0]
         rows = np.repeat(run_s - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
         q_b = torch.from_numpy(q).to(torch.bfloat16)
 
@@ -1032,11 +1063,12 @@ class IvfIndex:
             rc = self.row_cluster[r]
             rs = torch.mv(block, q_b).float().numpy()
             sc = rs + row_cs[rc]
-            keep = (sc >= t - _bf16_err(rs)) & in_run[rc]  # gap rows (not of a candidate cluster) never count
+            err = _bf16_err(rs) + 2.0**-8 * self.norms[r]  # output rounding + the query's
+            keep = (sc >= t - err) & in_run[rc]  # gap rows (not of a candidate cluster) never count
             if filt is not None and not filt.is_empty():
                 keep &= self._rows_mask(r, filt)
             idx = np.flatnonzero(keep)
-            return r[idx], sc[idx], rs[idx]
+            return r[idx], sc[idx], err[idx]
 
         workers = _pool()._max_workers
         if len(rows) < self.parallel_rows or workers < 2:
@@ -1045,6 +1077,51 @@ class IvfIndex:
             parts = [f.result() for f in [_pool().submit(score, c) for c in np.array_split(rows, workers)]]
             rows_out, scores_out, res_out = (np.concatenate([p[i] for p in parts]) for i in range(3))
         return rows_out.astype(np.int64), scores_out.astype(np.float32), res_out
+
+    def _scan(self, Q: np.ndarray, thresholds, filt):
+        """Every row scored for each query, in disk order, `scan_rows` rows per matrix
+        product (queries as its columns; on the worker threads in contiguous slices).
+        Q [M, D] unit float32, thresholds [M]. Returns per query (rows, scores, error
+        bounds) of the rows with score >= t less its error bound, as `_above`."""
+        import torch
+
+        m = Q.shape[0]
+        t = np.asarray(thresholds, np.float32)
+        cs = (self.centroids @ Q.T).astype(np.float32)  # [K, M] exact mean scores
+        Qb = torch.from_numpy(np.ascontiguousarray(Q.T, np.float32)).to(torch.bfloat16)  # [D, M]
+        q1 = Qb[:, 0].contiguous()
+        filtered = filt is not None and not filt.is_empty()
+
+        def part(a: int, b: int):
+            got = [[] for _ in range(m)]
+            for s in range(a, b, self.scan_rows):
+                e = min(s + self.scan_rows, b)
+                block = self.residuals[s:e]
+                # one query: a matrix-vector product (~1.5x faster than a one-column product)
+                rs = (torch.mv(block, q1)[:, None] if m == 1 else block @ Qb).float().numpy()
+                sc = rs + cs[self.row_cluster[s:e]]
+                err = _bf16_err(rs) + 2.0**-8 * self.norms[s:e, None]  # output rounding + the query's
+                ok = sc >= t - err
+                if filtered:
+                    ok &= self._rows_mask(np.arange(s, e), filt)[:, None]
+                for j in range(m):
+                    idx = np.flatnonzero(ok[:, j])
+                    got[j].append((idx + s, sc[idx, j], err[idx, j]))
+            return got
+
+        workers = _pool()._max_workers
+        if self.n < self.parallel_rows or workers < 2:
+            parts = [part(0, self.n)]
+        else:  # torch releases the GIL: slices score in parallel threads
+            cuts = np.linspace(0, self.n, workers + 1).astype(np.int64)
+            parts = [f.result() for f in [_pool().submit(part, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]]
+        out = []
+        for j in range(m):
+            pieces = [p for got in parts for p in got[j]]
+            out.append((np.concatenate([p[0] for p in pieces]).astype(np.int64),
+                        np.concatenate([p[1] for p in pieces]).astype(np.float32),
+                        np.concatenate([p[2] for p in pieces]).astype(np.float32)))
+        return out
 
 
 def _ivf_hits(ivf: IvfIndex, Q, thr, lim, filt, margin: float, with_payload: bool) -> list[Hits]:

@@ -29,11 +29,9 @@ def unit(a):
     return a / np.linalg.norm(a, axis=-1, keepdims=True)
 
 
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """A store of 3000 'Gaussians', each a noisy mix of concept vectors (chairs, tables,
-    mugs, chairs touching tables, background), an exact index (so results are comparable with
-    brute force), and a lookup text encoder over the same concept vectors."""
+def world_vectors():
+    """3000 'Gaussians', each a noisy mix of concept vectors (chairs, tables, mugs, chairs
+    touching tables, background), and the concept vectors."""
     rng = np.random.default_rng(0)
     common = unit(rng.standard_normal(DIM))
     concept = {p: unit(0.5 * common + unit(rng.standard_normal(DIM))) for p in PHRASES if p != "the table"}
@@ -45,16 +43,46 @@ def world(tmp_path_factory):
         0.5 * concept["chair"] + 0.5 * concept["table"] + 0.2 * rng.standard_normal((400, DIM)) / np.sqrt(DIM),
         common + 1.0 * rng.standard_normal((1000, DIM)) / np.sqrt(DIM),
     ]
-    X = unit(np.concatenate(parts)).astype(np.float32)
+    return unit(np.concatenate(parts)).astype(np.float32), concept
+
+
+def world_store(path, X, **config):
     n = len(X)
-    cfg = StoreConfig(path=tmp_path_factory.mktemp("q") / "store", index="exact", datatype="float32", progress=False,
-                      batch_size=1024)
+    rng = np.random.default_rng(1)
+    cfg = StoreConfig(path=path, progress=False, batch_size=1024, **config)
     store = open_store(cfg, Provenance(checkpoint_sha256="t", encoder_name="lookup", encoder_dim=DIM))
     store.populate(X, xyz=rng.normal(size=(n, 3)), rgb=rng.random((n, 3)), weight_sum=np.ones(n),
                    n_obs=np.ones(n, np.int32))
+    return store
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """The world's Gaussians in a store with an exact index (results comparable with brute
+    force over the float32 vectors), and a lookup text encoder over its concept vectors."""
+    X, concept = world_vectors()
+    store = world_store(tmp_path_factory.mktemp("q") / "store", X, index="exact", datatype="float32")
     enc = LookupTextEncoder(list(concept), np.stack(list(concept.values())), model_name="test-lookup")
     yield store, TextEmbedder(enc), X, concept
     store.close()
+
+
+@pytest.fixture(scope="module", params=["calibrated", "bound"])
+def ivf_world(request, tmp_path_factory):
+    """The same world in the embedded store's IVF index: with its calibrated margin (a
+    statistical bound: ~2% of a narrow query's matches can be missed), or with margin 1,
+    for which the bound is Cauchy-Schwarz's and the IVF misses nothing."""
+    X, concept = world_vectors()
+    margin = None if request.param == "calibrated" else 1.0
+    store = world_store(tmp_path_factory.mktemp("qi") / "store", X, index="ivf", ivf_margin=margin)
+    enc = LookupTextEncoder(list(concept), np.stack(list(concept.values())), model_name="test-lookup")
+    yield request.param, store, TextEmbedder(enc), X, concept
+    store.close()
+
+
+def store_cosines(store, n, queries):
+    """Brute force with the store's own arithmetic: every Gaussian's cosine to each query."""
+    return store.score(np.arange(n), np.atleast_2d(queries))
 
 
 def brute_cosine(X, q, threshold, limit=None):
@@ -185,6 +213,73 @@ def test_relevancy_with_an_exclusion_counts_it_as_a_negative(world):
     np.testing.assert_allclose(res.scores, rel[res.ids], atol=1e-4)
     assert len(res) == 50 and res.scores.min() >= np.sort(rel)[-50] - 1e-4
     assert np.all((X[res.ids] @ concept["chair"]) > (X[res.ids] @ concept["table"]))
+
+
+@pytest.mark.parametrize("r", [0.5, 0.6, 0.8])
+@pytest.mark.parametrize("text", ["mug", "chair but not the table"])
+def test_relevancy_on_the_ivf_store_equals_brute_force_over_every_gaussian(ivf_world, r, text):
+    kind, store, emb, X, concept = ivf_world
+    res = search_text(store, emb, text, mode="relevancy", threshold=r).matches[0]
+    q = concept[res.label]
+    negs = np.stack([concept[n] for n in (*CANONICAL_NEGATIVES, *res.excluded)])
+    S = store_cosines(store, len(X), np.concatenate([q[None], negs]))
+    rel = relevancy(S[:, 0], S[:, 1:])
+    want = np.flatnonzero(rel >= r)
+    assert len(want) > 50
+    np.testing.assert_allclose(res.scores, rel[res.ids], atol=1e-5)
+    assert np.all(res.scores >= r) and np.all(np.diff(res.scores) <= 1e-7)
+    found = set(res.ids.tolist())
+    border = set(np.flatnonzero(np.abs(rel - r) < 1e-4).tolist())
+    if kind == "bound":  # an IVF that misses nothing: every match, nothing else
+        assert found ^ set(want.tolist()) <= border
+    else:  # nothing outside the matches; at most the IVF's few statistical misses
+        assert found - set(want.tolist()) <= border
+        assert len(found & set(want.tolist())) >= 0.97 * len(want)
+    # The same relevancy that the float32 vectors give, up to the IVF's bfloat16 residuals.
+    rel_f32 = relevancy(X @ q, X @ negs.T)
+    np.testing.assert_allclose(res.scores, rel_f32[res.ids], atol=0.02)
+
+
+def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch):
+    """A threshold search whose IVF candidates are most of the store reads every row in
+    order instead: with the calibrated (statistical) margin too, it finds every Gaussian
+    above the threshold. Scanning and gathering agree wherever both are exact, and several
+    queries scanned together get the answers each gets alone."""
+    from lang_splat_vdb.store import IvfIndex
+
+    kind, store, emb, X, concept = ivf_world
+    Q = np.stack([concept["mug"], concept["chair"], concept["table"]])
+    S = store_cosines(store, len(X), Q)
+    wide = [float(np.quantile(S[:, j], 0.4)) for j in range(len(Q))]  # 60% of the Gaussians match
+    for j, t in enumerate(wide):
+        (hits,) = store.search(Q[j], threshold=t)
+        want = np.flatnonzero(S[:, j] >= t)
+        border = set(np.flatnonzero(np.abs(S[:, j] - t) < 1e-5).tolist())
+        assert set(hits.ids.tolist()) ^ set(want.tolist()) <= border
+        # search's scores keep the bfloat16 output rounding (2^-9 of q . residual) away from the threshold
+        np.testing.assert_allclose(hits.scores, S[hits.ids, j], atol=2e-3)
+        assert np.all(np.diff(hits.scores) <= 0)
+    together = store.search(Q, threshold=wide)
+    for j, t in enumerate(wide):
+        alone = store.search(Q[j], threshold=t)[0]
+        # the same Gaussians (the order of near-ties may differ: one product vs three)
+        np.testing.assert_array_equal(np.sort(together[j].ids), np.sort(alone.ids))
+    # Forced to scan (and forced never to): narrow queries too, with filters.
+    from lang_splat_vdb.store import StoreFilter
+
+    narrow = [float(np.quantile(S[:, j], 0.97)) for j in range(len(Q))]
+    monkeypatch.setattr(IvfIndex, "full_scan_fraction", 0.0)
+    scanned = store.search(Q, threshold=narrow, filter=StoreFilter(min_n_obs=1))
+    for j, t in enumerate(narrow):
+        assert set(scanned[j].ids.tolist()) ^ set(np.flatnonzero(S[:, j] >= t).tolist()) <= \
+            set(np.flatnonzero(np.abs(S[:, j] - t) < 1e-5).tolist())
+    assert all(len(h) == 0 for h in store.search(Q, threshold=narrow, filter=StoreFilter(min_n_obs=2)))
+    monkeypatch.setattr(IvfIndex, "full_scan_fraction", np.inf)
+    gathered = store.search(Q, threshold=narrow)
+    for j in range(len(Q)):
+        assert set(gathered[j].ids.tolist()) <= set(scanned[j].ids.tolist())
+        if kind == "bound":
+            np.testing.assert_array_equal(np.sort(gathered[j].ids), np.sort(scanned[j].ids))
 
 
 def test_relevancy_refuses_no_negatives(world):
