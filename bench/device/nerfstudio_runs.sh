@@ -15,5 +15,8 @@ if [ -z "${GSPLAT_PREBUILT_SO:-}" ]; then  # built by an earlier call on this ma
   cp bench/device/sitecustomize.py /tmp/site/sitecustomize.py
 fi
 python3 -c "import gsplat, torch; from gsplat.cuda._backend import _C; print('gsplat backend', _C)"
-python3 bench/bench_viewer_latency.py --n 1000000 --device cuda --threads 8 --out "$OUT/viewer_latency_gpu.json" 2>&1 | grep -v Warning | tail -25
-python3 bench/bench_method_vs_splatfacto.py --out "$OUT/method_vs_splatfacto.json" 2>&1 | grep "^{\|^scene\|Error\|error\|\"" | tail -30
+# Time limits per step (seconds) so that one slow step leaves the other's result: VIEWER_S, METHOD_S.
+timeout "${VIEWER_S:-200}" python3 bench/bench_viewer_latency.py --n 1000000 --device cuda --threads 8 \
+  --out "$OUT/viewer_latency_gpu.json" 2>&1 | grep -v Warning | tee "$OUT/viewer_latency_gpu.log" | tail -25
+timeout "${METHOD_S:-300}" python3 bench/bench_method_vs_splatfacto.py --steps "${METHOD_STEPS:-3000}" \
+  --out "$OUT/method_vs_splatfacto.json" 2>&1 | tee "$OUT/method_vs_splatfacto.log" | grep "^{\|^scene\|Error\|error\|\"" | tail -30
