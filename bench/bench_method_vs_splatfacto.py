@@ -67,6 +67,10 @@ def trainer_config(method: str, data: Path, out: Path, steps: int, seed: int):
     return config
 
 
+def pipeline_device(trainer) -> str:
+    return str(next(trainer.pipeline.model.parameters()).device)
+
+
 def train(method: str, data: Path, out: Path, steps: int, seed: int) -> dict:
     from nerfstudio.engine.callbacks import TrainingCallbackLocation
     from lang_splat_vdb.nerfstudio_method import _LPIPSBuiltLazily
@@ -79,6 +83,7 @@ def train(method: str, data: Path, out: Path, steps: int, seed: int) -> dict:
     trainer = config.setup(local_rank=0, world_size=1)
     with _LPIPSBuiltLazily(enabled=False):
         trainer.setup()
+    print(f"{method}: set up on {pipeline_device(trainer)}", flush=True)
     pipeline = trainer.pipeline
     step_times = []
     for step in range(steps):
@@ -92,6 +97,9 @@ def train(method: str, data: Path, out: Path, steps: int, seed: int) -> dict:
             cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
         sync()
         step_times.append(time.perf_counter() - t)
+        if (step + 1) % 250 == 0 or step == 0:  # a run stopped at a time limit still says how fast it was
+            print(f"{method} step {step + 1}/{steps}: {1e3 * statistics.median(step_times[-250:]):.2f} ms/step, "
+                  f"{int(pipeline.model.means.shape[0])} Gaussians", flush=True)
     psnrs = eval_psnr(pipeline)
     n = int(pipeline.model.means.shape[0])
     del trainer, pipeline
