@@ -145,6 +145,8 @@ def add_embed_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tiny", action="store_true",
                         help="the project's tiny trained test model instead of --encoder-model/--encoder-pretrained")
     parser.add_argument("--k", type=int, default=None, help="contributors kept per pixel (default 8)")
+    parser.add_argument("--min-labelled-share", type=float, default=None,
+                        help="store a Gaussian only if this share of its weight fell on masked pixels (default 0.5)")
     parser.add_argument("--threshold", type=float, default=None, help="default cosine threshold to record in the run")
     parser.add_argument("--store-url", default=None, help="a Qdrant server (http://host:6333) instead of the embedded store")
     parser.add_argument("--store-collection", default="gaussians", help="collection name on the Qdrant server")
@@ -184,6 +186,8 @@ def embed_config_from_args(args: argparse.Namespace, base=None):
             cfg.encoder = dataclasses.replace(cfg.encoder, device=args.device)
     if args.k is not None:
         cfg.contributors_k = args.k
+    if args.min_labelled_share is not None:
+        cfg.min_labelled_share = args.min_labelled_share
     if args.level is not None:
         cfg.level = args.level
     if args.threshold is not None:

@@ -231,6 +231,9 @@ class Variant:
         answered by the level whose matches score highest.
     crop: the encoder's crop, "masked" (object on white) or "box" (box crop padded square).
     mode: "cosine" or "relevancy" (LERF's).
+    oracle_background: oracle only: pixels of no object get their own mask (False: left
+        unlabelled, as SAM leaves what it finds no mask for).
+    min_labelled_share: Gaussians with less of their weight on masked pixels are not stored.
     """
 
     name: str
@@ -239,13 +242,16 @@ class Variant:
     levels: tuple = ("default",)
     crop: str = "masked"
     mode: str = "cosine"
+    oracle_background: bool = True
+    min_labelled_share: float = 0.5
 
     @property
     def mapping_key(self) -> str:
         """Variants with equal keys share their runs (they differ only in how they query)."""
+        share = "" if self.min_labelled_share == 0.5 else f"-share{self.min_labelled_share:g}"
         if self.semantics == "oracle":
-            return "oracle"
-        return f"masks-{'-'.join(self.levels)}-{self.crop}"
+            return "oracle" + ("" if self.oracle_background else "-uncovered") + share
+        return f"masks-{'-'.join(self.levels)}-{self.crop}" + share
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
@@ -255,6 +261,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("masks-3-levels", "masks, 3 levels (whole/part/subpart), masked crop, cosine",
             levels=("whole", "part", "subpart")),
     Variant("oracle", "oracle: ground-truth masks, one vector per concept, cosine", semantics="oracle"),
+    # Pixels no mask covers, as SAM leaves them: without and with the labelled-share filter.
+    Variant("oracle-uncovered-all", "oracle, background unlabelled, every Gaussian a mask saw stored",
+            semantics="oracle", oracle_background=False, min_labelled_share=0.0),
+    Variant("oracle-uncovered", "oracle, background unlabelled, labelled share >= 0.5 (the default)",
+            semantics="oracle", oracle_background=False),
 )}
 
 
@@ -391,9 +402,10 @@ def _embed_variant(variant: Variant, data: Path, runs: Path, encoder: _Encoder, 
     from lang_splat_vdb.scene import EmbedConfig, embed_ply, read_run_info
 
     seconds: dict = {}
-    base = dict(contributors_k=settings.contributors_k, device=device, progress=False)
+    base = dict(contributors_k=settings.contributors_k, device=device, progress=False,
+                min_labelled_share=variant.min_labelled_share)
     if variant.semantics == "oracle":
-        configs = [EmbedConfig(semantics="oracle", **base)]
+        configs = [EmbedConfig(semantics="oracle", oracle_background=variant.oracle_background, **base)]
     else:
         if settings.sam_checkpoint:
             masks = SAMMasksConfig(checkpoint=settings.sam_checkpoint, levels=variant.levels, device=device)

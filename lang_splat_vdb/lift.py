@@ -8,6 +8,11 @@ where w_i(p) = alpha_i(p) * T_i(p) is the Gaussian's blending weight at the pixe
 `gsplat_patch.contributors`) and E_v[m] the embedding of mask m in view v. No optimisation:
 this is one pass of sums.
 
+Pixels with no mask (label -1: SAM covers only part of an image) do not vote, but their weight
+is kept apart as `unlabelled_weight`: a Gaussian of the background, seen once through an
+object's outline and otherwise only on unlabelled pixels, would take that object's embedding
+from a sliver of its weight. `LiftedEmbeddings.kept(min_labelled_share)` drops such Gaussians.
+
 The sums are accumulated sparsely: per view the (Gaussian, mask) pairs that occur are found
 with one `torch.unique`, their weights summed, and only then multiplied by the mask
 embeddings. Memory is O(N * D) for the running sums plus the pairs of one view; a dense
@@ -35,16 +40,32 @@ class LiftedEmbeddings:
         Rows of Gaussians that no mask saw are zero: check `observed`, never trust a zero row.
     weight_sum: [N] float32, sum of w_i(p) over all labelled pixels of all views.
     n_obs: [N] int32, how many (view, mask) embeddings were averaged into the Gaussian.
+    unlabelled_weight: [N] float32, sum of w_i(p) over pixels that no mask covers.
     """
 
     embeddings: Tensor
     weight_sum: Tensor
     n_obs: Tensor
+    unlabelled_weight: Tensor
 
     @property
     def observed(self) -> Tensor:
         """[N] bool: Gaussians that at least one mask saw."""
         return self.weight_sum > 0
+
+    @property
+    def labelled_share(self) -> Tensor:
+        """[N] float32 in [0, 1]: the share of a Gaussian's weight that fell on masked pixels
+        (0 for Gaussians that contribute to no pixel)."""
+        total = self.weight_sum + self.unlabelled_weight
+        return torch.where(total > 0, self.weight_sum / total.clamp(min=1e-30), torch.zeros_like(total))
+
+    def kept(self, min_labelled_share: float) -> Tensor:
+        """[N] bool: observed Gaussians with at least this share of their weight on masks."""
+        if not 0.0 <= min_labelled_share <= 1.0:
+            raise ValueError(f"min_labelled_share must be in [0, 1] (0 keeps every observed Gaussian); "
+                             f"got {min_labelled_share}")
+        return self.observed & (self.labelled_share >= min_labelled_share)
 
     def normalized(self) -> Tensor:
         """[N, D] unit-length embeddings (zero rows stay zero), as the cosine store wants them."""
@@ -71,6 +92,7 @@ class EmbeddingAccumulator:
         self.weighted_sum = torch.zeros(n_gaussians, dim, dtype=torch.float32, device=self.device)
         self.weight_sum = torch.zeros(n_gaussians, dtype=torch.float32, device=self.device)
         self.n_obs = torch.zeros(n_gaussians, dtype=torch.int32, device=self.device)
+        self.unlabelled_weight = torch.zeros(n_gaussians, dtype=torch.float32, device=self.device)
         self.n_views = 0
 
     def add_view(self, ids: Tensor, weights: Tensor, label_map: Tensor, mask_embeddings: Tensor) -> None:
@@ -85,10 +107,13 @@ class EmbeddingAccumulator:
         ids, weights, label_map, mask_embeddings = self._checked(ids, weights, label_map, mask_embeddings)
         n_masks = mask_embeddings.shape[0]
         self.n_views += 1
+        labels = label_map.unsqueeze(-1).expand_as(ids)
+        valid = (ids >= 0) & (weights > 0)
+        unlabelled = valid & (labels < 0)
+        self.unlabelled_weight.index_add_(0, ids[unlabelled], weights[unlabelled].to(torch.float32))
         if n_masks == 0:
             return
-        labels = label_map.unsqueeze(-1).expand_as(ids)
-        keep = (ids >= 0) & (labels >= 0) & (weights > 0)
+        keep = valid & (labels >= 0)
         gauss = ids[keep]
         if gauss.numel() == 0:
             return
@@ -112,7 +137,7 @@ class EmbeddingAccumulator:
         observed = self.weight_sum > 0
         embeddings = torch.zeros_like(self.weighted_sum)
         embeddings[observed] = self.weighted_sum[observed] / self.weight_sum[observed, None]
-        return LiftedEmbeddings(embeddings, self.weight_sum.clone(), self.n_obs.clone())
+        return LiftedEmbeddings(embeddings, self.weight_sum.clone(), self.n_obs.clone(), self.unlabelled_weight.clone())
 
     def _checked(self, ids: Tensor, weights: Tensor, label_map: Tensor, mask_embeddings: Tensor):
         if ids.dim() != 3 or weights.shape != ids.shape:

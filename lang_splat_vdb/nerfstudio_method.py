@@ -303,6 +303,11 @@ class LangSplatVDBModelConfig(SplatfactoModelConfig):
     """Masks (SAM or Felzenszwalb) and the encoder; cache_dir relative to the run folder."""
     embed_level: int = 0
     """Which mask level (index into semantics.masks.levels) is lifted into the store."""
+    min_labelled_share: float = 0.5
+    """Store a Gaussian only if at least this share of its blending weight fell on pixels that
+    some mask covers. SAM leaves pixels uncovered: a background Gaussian seen once through an
+    object's outline would otherwise take that object's embedding. 0 keeps every Gaussian a
+    mask saw."""
     store: StoreConfig = field(default_factory=StoreConfig)
     """Where the embeddings go. path None: <run folder>/store (Qdrant Edge)."""
     eval_lpips: bool = True
@@ -522,6 +527,7 @@ class LangSplatVDBModel(SplatfactoModel):
         self.store = embed_scene(
             self.get_gaussians(), cameras, transform, scene_fingerprint(dict(self.gauss_params.items())),
             semantics, self.config.store, run_dir, K=self.config.contributors_k,
+            min_labelled_share=self.config.min_labelled_share,
         )  # fmt: skip
         return self.store
 
@@ -535,6 +541,7 @@ def embed_scene(
     store: StoreConfig,
     run_dir: Path,
     K: int = 8,
+    min_labelled_share: float = 0.5,
 ):
     """Lift ``semantics`` onto the Gaussians and populate the store; returns it, open.
 
@@ -553,6 +560,7 @@ def embed_scene(
             store at a path given in the config is left to the store's own checks (refused
             if it holds another scene).
         K: contributors per pixel.
+        min_labelled_share: see LangSplatVDBModelConfig.min_labelled_share.
     """
     from lang_splat_vdb.store import open_store
 
@@ -566,10 +574,11 @@ def embed_scene(
     provenance = Provenance(
         checkpoint_sha256=fingerprint, encoder_name=semantics.encoder_name, encoder_dim=semantics.dim, frame="capture"
     )
-    seen = lifted.observed
+    seen = lifted.kept(min_labelled_share)
     if not bool(seen.any()):
-        raise ValueError(f"no Gaussian was seen by any mask of the {cameras.n} training views: nothing to store. "
-                         f"Check that the views show the scene and that the masks are not empty")
+        raise ValueError(f"no Gaussian was seen by any mask of the {cameras.n} training views (with at least "
+                         f"{min_labelled_share:.0%} of its weight on masked pixels): nothing to store. Check that the "
+                         "views show the scene and that the masks are not empty, or lower min_labelled_share")
     opened = open_store(store_cfg, provenance)
     try:
         # Only the Gaussians some mask saw (the others have no embedding), each under its own

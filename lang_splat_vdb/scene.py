@@ -637,6 +637,11 @@ class EmbedConfig:
     """StoreConfig (None: Qdrant Edge in RUN/store)."""
     contributors_k: int = 8
     """K: Gaussians kept per pixel when lifting."""
+    min_labelled_share: float = 0.5
+    """Store a Gaussian only if at least this share of its blending weight fell on pixels that
+    some mask covers. SAM leaves pixels uncovered: a background Gaussian seen once through an
+    object's outline would otherwise take that object's embedding. 0 keeps every Gaussian a
+    mask saw."""
     level: int = 0
     """Which of the mask generator's levels to lift (index into its levels)."""
     device: str = "auto"
@@ -644,6 +649,9 @@ class EmbedConfig:
     query_threshold: Optional[float] = None
     """A default cosine threshold to record in the run (None: the encoder's default)."""
     oracle_dim: int = 64
+    oracle_background: bool = True
+    """Oracle only: pixels of no object form one more mask, as a segmenter that covers the
+    image gives them. False leaves them unlabelled, as SAM leaves what it finds no mask for."""
     progress: bool = True
 
 
@@ -867,6 +875,9 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
     t0 = time.perf_counter()
     if config.contributors_k < 1:
         raise ValueError(f"contributors_k must be >= 1, got {config.contributors_k}")
+    if not 0.0 <= config.min_labelled_share <= 1.0:
+        raise ValueError(f"min_labelled_share must be in [0, 1] (0 keeps every Gaussian a mask saw), "
+                         f"got {config.min_labelled_share}")
     store_cfg = copy.deepcopy(config.store) if config.store is not None else StoreConfig()
     if store_cfg.backend == "edge" and store_cfg.path is None:
         store_cfg.path = out / "store"
@@ -888,11 +899,13 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
     stage_seconds: dict = {}
     lifted = map_embeddings(gaussians, cameras, view, dim, K=config.contributors_k, device=device,
                             progress=config.progress, seconds=stage_seconds)
-    observed = lifted.observed.cpu().numpy()
+    kept = lifted.kept(config.min_labelled_share)
+    observed = kept.cpu().numpy()
     n_seen = int(observed.sum())
     if n_seen == 0:
-        raise RunError("no Gaussian was seen by any mask: check that the PLY and the dataset's poses are in the frame "
-                       "given (--ply-frame), and that the images show the scene")
+        raise RunError(f"no Gaussian was seen by any mask (with at least {config.min_labelled_share:.0%} of its weight "
+                       "on masked pixels): check that the PLY and the dataset's poses are in the frame given "
+                       "(--ply-frame), and that the images show the scene")
     t_lift = time.perf_counter() - t0 - t_sem
 
     provenance = Provenance(checkpoint_sha256=fingerprint, encoder_name=encoder_rec["name"], encoder_dim=int(dim),
@@ -901,14 +914,14 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
         shutil.rmtree(store_cfg.path, ignore_errors=True)
     from lang_splat_vdb.reconstruct import apply_map
 
-    # Only the Gaussians some mask saw (the others have no embedding), each under its own
-    # id: point id = Gaussian id, as ns-train langsplat-vdb stores them.
+    # Only the Gaussians some mask saw (the others have no embedding; see min_labelled_share),
+    # each under its own id: point id = Gaussian id, as ns-train langsplat-vdb stores them.
     seen = np.flatnonzero(observed)
     xyz = apply_map(frames["model_to_capture"], gaussians.means.detach().cpu().numpy()[seen])
     store = open_store(store_cfg, provenance)
     try:
         store.populate(
-            lifted.normalized()[lifted.observed].cpu().numpy(),  # rows in id order, as seen
+            lifted.normalized()[kept].cpu().numpy(),  # rows in id order, as seen
             xyz=xyz.astype(np.float32),
             rgb=gaussians.rgb.detach().cpu().numpy()[seen],
             weight_sum=lifted.weight_sum.cpu().numpy()[seen],
@@ -925,6 +938,9 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
         store_path = os.path.relpath(p, out.resolve()) if p.is_relative_to(out.resolve()) else str(p)
     mapping_rec.update(
         contributors_k=int(config.contributors_k),
+        min_labelled_share=float(config.min_labelled_share),
+        n_stored=n_seen,
+        n_observed=int(lifted.observed.sum()),
         level=int(config.level),
         n_views=int(cameras.n),
         image_size=[int(cameras.width), int(cameras.height)],
@@ -1058,7 +1074,7 @@ def _oracle_semantics(out: Path, dataset, cameras, images, config: EmbedConfig):
         if name not in mask_of:
             raise RunError(f"{name} has no instance mask in {gt_path}")
         inst = synthetic.read_instance_mask(dataset / mask_of[name]).to(torch.int64) - 1
-        return torch.where(inst < 0, background, inst), object_vectors
+        return torch.where(inst < 0, background if config.oracle_background else -1, inst), object_vectors
 
     encoder_rec = {"kind": "lookup", "path": "text_table.npz", "embed_dim": dim, "name": f"oracle-concepts/{dim}"}
-    return view, dim, encoder_rec, {"semantics": "oracle"}
+    return view, dim, encoder_rec, {"semantics": "oracle", "oracle_background": bool(config.oracle_background)}

@@ -191,3 +191,22 @@ def test_lsvdb_eval_runs_the_lerf_ovs_protocols_when_given_a_label_folder(tmp_pa
     rc = main(["eval", "--lerf-ovs", str(tmp_path / "label" / "teatime"), "--run", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert rc == 2 and "label folder" in err and "teatime" in err
+
+
+def test_uncovered_pixels_leak_objects_onto_the_floor_unless_the_labelled_share_is_kept(tmp_path):
+    """SAM leaves pixels without a mask. With the oracle's background left unlabelled, floor
+    Gaussians seen through an object's outline take the object's vector and stretch its box;
+    keeping only Gaussians with half their weight on masked pixels (the default) stops it."""
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    threads = torch.get_num_threads()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main_eval(parser.parse_args(["--out", str(tmp_path), "--preset", "ci", "--quiet",
+                                            "--variants", "oracle-uncovered-all,oracle-uncovered"])) == 0
+    torch.set_num_threads(threads)
+    overall = json.loads((tmp_path / "results.json").read_text())["overall"]
+    leak, kept = overall["oracle-uncovered-all"], overall["oracle-uncovered"]
+    assert kept["loc_acc"] == 1.0 and kept["precision"] == 1.0
+    assert kept["box_miou"] > leak["box_miou"] + 0.1
+    assert kept["count_acc"] > leak["count_acc"]

@@ -110,3 +110,23 @@ def test_bad_input_is_explained():
         acc.add_view(ids + 10, w, torch.zeros(3, 3, dtype=torch.int64), torch.ones(1, 4))
     with pytest.raises(ValueError, match=r"\[H, W, K\]"):
         acc.add_view(ids[None], w[None], torch.zeros(3, 3, dtype=torch.int64), torch.ones(1, 4))
+
+
+def test_weight_on_unlabelled_pixels_is_kept_apart_and_filters_slivers():
+    # Gaussian 0 is an object's: all its weight on mask 0. Gaussian 1 is the floor behind the
+    # object's outline: a sliver on the mask's edge pixel, the rest on pixels no mask covers.
+    emb = torch.nn.functional.normalize(torch.randn(1, 4, generator=torch.Generator().manual_seed(3)), dim=-1)
+    labels = torch.tensor([[0, 0, -1, -1, -1]])
+    ids = torch.tensor([[[0, -1], [0, 1], [1, -1], [1, -1], [1, -1]]])
+    weights = torch.tensor([[[0.9, 0.0], [0.8, 0.05], [0.6, 0.0], [0.6, 0.0], [0.6, 0.0]]])
+    lifted = lift_embeddings([(ids, weights, labels, emb)], n_gaussians=3, dim=4)
+    torch.testing.assert_close(lifted.unlabelled_weight, torch.tensor([0.0, 1.8, 0.0]))
+    # The sliver alone gives the floor Gaussian the object's embedding...
+    assert lifted.observed.tolist() == [True, True, False]
+    torch.testing.assert_close(lifted.embeddings[1], emb[0])
+    # ...which the labelled share shows (0.05 of 1.85) and kept() drops.
+    torch.testing.assert_close(lifted.labelled_share, torch.tensor([1.0, 0.05 / 1.85, 0.0]))
+    assert lifted.kept(0.5).tolist() == [True, False, False]
+    assert lifted.kept(0.0).tolist() == [True, True, False]
+    with pytest.raises(ValueError, match="min_labelled_share"):
+        lifted.kept(1.5)
