@@ -374,6 +374,9 @@ def test_a_langsplat_vdb_embedding_stores_xyz_in_the_frame_scene_reports(tmp_pat
         return ns_method.SceneSemantics(view, len(labels), "oracle:instance-masks")
 
     model.semantics_factory = oracle
+    # This oracle leaves the background unlabelled and the untrained seed Gaussians are large:
+    # store every Gaussian a mask saw (the frames are what this test checks).
+    model.config.min_labelled_share = 0.0
     model.embed(dm, run)
     model.store.close()
     (run / "nerfstudio_models").mkdir()
