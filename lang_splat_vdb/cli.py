@@ -348,6 +348,9 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     parser.add_argument("--no-batch", action="store_true",
                         help="answer each request's store search alone (default: concurrent requests share searches)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes serving the run on one port, each reading the store (default 1: Python "
+                             "keeps one process to about one core)")
 
 
 def main_serve(args: argparse.Namespace) -> int:
@@ -362,7 +365,7 @@ def main_serve(args: argparse.Namespace) -> int:
               f"scene and download its Gaussians (--api-key)", file=sys.stderr)
     print(f"serving {args.run} on http://{args.host}:{args.port} (schema: /docs)", file=sys.stderr)
     serve(args.run, host=args.host, port=args.port, api_key=key, log_level=args.log_level,
-          batch_searches=False if args.no_batch else None)
+          batch_searches=False if args.no_batch else None, workers=args.workers)
     return 0
 
 

@@ -21,6 +21,12 @@ work per request; an idle one answers at once, with no waiting window. Everythin
 (text embedding, clustering, the JSON) runs in each request's own thread.
 LSVDB_SERVE_BATCH=0 turns the sharing off (the bench's comparison).
 
+`lsvdb serve --workers N` runs N processes on one port (uvicorn's workers), each with the
+scene loaded and the store opened read-only (its IVF files, shared through the page cache):
+Python holds one core per process, so one process cannot keep two busy. A query's id is
+written to a folder the workers share, with its request, so that whichever worker gets
+GET /objects/{id}/... can answer it (recomputing the query once if it did not).
+
 Security: binds 127.0.0.1 unless told otherwise. With an API key, every endpoint but
 /health, /docs and /openapi.json needs the header `X-API-Key: <key>`. Errors are JSON
 `{"error": "..."}` with a 4xx status (400 bad request, 401 key, 404 unknown, 422 invalid
@@ -32,12 +38,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import os
 import re
 import secrets
 import threading
 import uuid
 from collections import OrderedDict
+from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
@@ -255,12 +263,14 @@ class CoalescedSearch:
 
 
 def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 256,
-               batch_searches: Optional[bool] = None) -> FastAPI:
+               batch_searches: Optional[bool] = None, shared_queries: Optional[Path] = None) -> FastAPI:
     """The FastAPI app serving one loaded scene (see the module docstring).
 
     batch_searches: answer concurrent requests' store searches together (`CoalescedSearch`);
     None: on unless the environment sets LSVDB_SERVE_BATCH=0. The caller's `scene` is not
     changed: the app queries a shallow copy of it whose store is wrapped.
+    shared_queries: a folder where each query id's request is written (several worker
+    processes: any of them can then serve the id's objects).
     """
     if batch_searches is None:
         batch_searches = os.environ.get("LSVDB_SERVE_BATCH", "1").strip().lower() not in ("0", "false", "no", "off")
@@ -348,6 +358,8 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
             except ValueError as e:
                 raise _Error(400, str(e)) from None
             qid = uuid.uuid4().hex
+            if shared_queries is not None:
+                _write_request(shared_queries, qid, key)
             with lock:
                 answers[qid] = (key, answer)
                 by_request[key] = qid
@@ -365,6 +377,14 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
         with lock:
             entry = answers.get(query_id)
         answer = entry[1] if entry is not None else None
+        if answer is None and shared_queries is not None:
+            key = _read_request(shared_queries, query_id)  # asked of another worker
+            if key is not None:
+                answer = scene.answer(*key[:4], frame=key[4])
+                with lock:
+                    answers[query_id] = (key, answer)
+                    while len(answers) > keep_answers:
+                        answers.popitem(last=False)
         if answer is None:
             raise _Error(404, f"no query {query_id}: unknown, or forgotten (the service keeps the last {keep_answers}); "
                               f"POST /query again")
@@ -380,6 +400,19 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
                         headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
     return app
+
+
+def _write_request(folder: Path, qid: str, key: tuple) -> None:
+    tmp = folder / f".{qid}.tmp"
+    tmp.write_text(json.dumps(list(key)))
+    os.replace(tmp, folder / f"{qid}.json")  # whole or absent, for a worker reading it
+
+
+def _read_request(folder: Path, qid: str) -> Optional[tuple]:
+    try:
+        return tuple(json.loads((folder / f"{qid}.json").read_text()))
+    except FileNotFoundError:
+        return None
 
 
 def _response(qid: str, answer: Answer, members: bool) -> QueryResponse:
@@ -405,16 +438,34 @@ class _Error(Exception):
 
 
 def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[str] = None,
-          log_level: str = "info", batch_searches: Optional[bool] = None) -> None:
-    """Load the run and serve it until interrupted (one process, one worker: it owns the store).
+          log_level: str = "info", batch_searches: Optional[bool] = None, workers: int = 1) -> None:
+    """Load the run and serve it until interrupted.
 
+    workers: 1 (default) serves from this process, which owns the store; N > 1 starts N
+    processes (`worker_app`), each reading the store read-only.
     batch_searches: see `create_app` (None: on unless LSVDB_SERVE_BATCH=0)."""
     import torch
     import uvicorn
 
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     # Requests run in parallel threads; each is a few small kernels (text tower, IVF
     # scoring) that gain nothing from intra-op threads and, on a busy machine, wait on them.
     torch.set_num_threads(1)
+    if workers > 1:
+        import shutil
+        import tempfile
+
+        Scene.open(run_dir, read_only=True).close()  # a bad run fails here, once, with its message
+        shared = Path(tempfile.mkdtemp(prefix="lsvdb-serve-queries-"))
+        os.environ[_WORKER_ENV] = json.dumps({"run": str(run_dir), "api_key": api_key, "batch": batch_searches,
+                                              "shared": str(shared)})
+        try:
+            uvicorn.run("lang_splat_vdb.service:worker_app", factory=True, host=host, port=port,
+                        log_level=log_level, workers=workers)
+        finally:
+            shutil.rmtree(shared, ignore_errors=True)
+        return
     scene = Scene.open(run_dir)
     try:
         scene.warm_up()
@@ -422,3 +473,20 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[
         uvicorn.run(app, host=host, port=port, log_level=log_level, workers=1)
     finally:
         scene.close()
+
+
+_WORKER_ENV = "LSVDB_SERVE_WORKER"
+
+
+def worker_app() -> FastAPI:
+    """The app of one `lsvdb serve --workers N` process (uvicorn imports it by name; the
+    settings come from the parent through the environment)."""
+    import torch
+
+    cfg = json.loads(os.environ[_WORKER_ENV])
+    torch.set_num_threads(1)
+    scene = Scene.open(cfg["run"], read_only=True)
+    scene.warm_up()
+    app = create_app(scene, api_key=cfg["api_key"], batch_searches=cfg["batch"], shared_queries=Path(cfg["shared"]))
+    app.router.on_shutdown.append(scene.close)
+    return app

@@ -3,6 +3,7 @@ scene, and once the real `lsvdb serve` process beside a CLI query on the same ru
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -268,18 +269,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.slow
-def test_lsvdb_serve_runs_beside_a_cli_query_of_the_same_run(run, capsys):
-    """The service owns the run's store; `lsvdb query` on the same run still answers (it
-    reads the store's index read-only) and both give the same objects."""
+@contextlib.contextmanager
+def serving(run_dir, *args, env):
+    """`lsvdb serve RUN ARGS` in a child process; yields its URL once /health answers."""
     import httpx
 
-    from lang_splat_vdb.cli import main
-
     port = _free_port()
-    env = dict(os.environ, LSVDB_API_KEY=KEY, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "lang_splat_vdb.cli", "serve", str(run[1]), "--port", str(port),
-                             "--log-level", "warning"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen([sys.executable, "-m", "lang_splat_vdb.cli", "serve", str(run_dir), "--port", str(port),
+                             "--log-level", "warning", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         url = f"http://127.0.0.1:{port}"
         deadline = time.time() + 240
@@ -291,15 +288,9 @@ def test_lsvdb_serve_runs_beside_a_cli_query_of_the_same_run(run, capsys):
                 pass
             if proc.poll() is not None or time.time() > deadline:
                 out = proc.stdout.read().decode(errors="replace") if proc.poll() is not None else ""
-                pytest.fail(f"lsvdb serve did not come up (exit {proc.poll()}): {out[-2000:]}")
+                pytest.fail(f"lsvdb serve {' '.join(args)} did not come up (exit {proc.poll()}): {out[-2000:]}")
             time.sleep(0.5)
-        served = httpx.post(url + "/query", json={"text": "cat"}, headers={"X-API-Key": KEY}, timeout=60).json()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            assert main(["query", str(run[1]), "cat", "--json"]) == 0
-        local = json.loads(capsys.readouterr().out)
-        assert [o["n_gaussians"] for o in local["objects"]] == [o["n_gaussians"] for o in served["objects"]]
-        np.testing.assert_allclose(local["objects"][0]["centroid"], served["objects"][0]["centroid"], atol=1e-9)
+        yield url
     finally:
         proc.terminate()
         try:
@@ -307,3 +298,49 @@ def test_lsvdb_serve_runs_beside_a_cli_query_of_the_same_run(run, capsys):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.slow
+def test_lsvdb_serve_runs_beside_a_cli_query_of_the_same_run(run, capsys):
+    """The service owns the run's store; `lsvdb query` on the same run still answers (it
+    reads the store's index read-only) and both give the same objects."""
+    import httpx
+
+    from lang_splat_vdb.cli import main
+
+    with serving(run[1], env=dict(os.environ, LSVDB_API_KEY=KEY, OMP_NUM_THREADS="1")) as url:
+        served = httpx.post(url + "/query", json={"text": "cat"}, headers={"X-API-Key": KEY}, timeout=60).json()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            assert main(["query", str(run[1]), "cat", "--json"]) == 0
+        local = json.loads(capsys.readouterr().out)
+        assert [o["n_gaussians"] for o in local["objects"]] == [o["n_gaussians"] for o in served["objects"]]
+        np.testing.assert_allclose(local["objects"][0]["centroid"], served["objects"][0]["centroid"], atol=1e-9)
+
+
+def test_an_object_url_works_on_any_worker(run, tmp_path):
+    """With several worker processes the download may reach another worker than the query
+    did: it finds the query's request in the shared folder and answers with the same object."""
+    shared = tmp_path / "queries"
+    shared.mkdir()
+    with Scene.open(run[1], read_only=True) as a, Scene.open(run[1], read_only=True) as b:
+        first = TestClient(create_app(a, shared_queries=shared))
+        second = TestClient(create_app(b, shared_queries=shared))
+        body = first.post("/query", json={"text": "cat"}).json()
+        assert body["objects"], body
+        url = body["objects"][0]["ply_url"]
+        assert second.get(url).content == first.get(url).content
+        assert second.get(f"/objects/{'0' * 32}/0.ply").status_code == 404  # asked of no worker
+
+
+@pytest.mark.slow
+def test_lsvdb_serve_with_two_workers_answers_and_serves_objects(run):
+    import httpx
+
+    with serving(run[1], "--workers", "2", env=dict(os.environ, OMP_NUM_THREADS="1")) as url:
+        assert httpx.get(url + "/health", timeout=10).json()["read_only_store"] is True
+        body = httpx.post(url + "/query", json={"text": "cat"}, timeout=60).json()
+        assert body["objects"]
+        ply_url = url + body["objects"][0]["ply_url"]
+        sizes = {len(httpx.get(ply_url, timeout=60).content) for _ in range(6)}  # whichever worker answers
+        assert len(sizes) == 1 and sizes.pop() > 100
