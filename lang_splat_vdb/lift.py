@@ -62,14 +62,18 @@ class LiftedEmbeddings:
 
     def kept(self, min_labelled_share: float) -> Tensor:
         """[N] bool: observed Gaussians with at least this share of their weight on masks."""
-        if not 0.0 <= min_labelled_share <= 1.0:
-            raise ValueError(f"min_labelled_share must be in [0, 1] (0 keeps every observed Gaussian); "
-                             f"got {min_labelled_share}")
+        check_min_labelled_share(min_labelled_share)
         return self.observed & (self.labelled_share >= min_labelled_share)
 
     def normalized(self) -> Tensor:
         """[N, D] unit-length embeddings (zero rows stay zero), as the cosine store wants them."""
         return torch.nn.functional.normalize(self.embeddings, dim=-1)
+
+
+def check_min_labelled_share(value: float) -> None:
+    """Raise ValueError unless value is a share in [0, 1] (see LiftedEmbeddings.kept)."""
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"min_labelled_share must be in [0, 1] (0 keeps every observed Gaussian); got {value}")
 
 
 class EmbeddingAccumulator:

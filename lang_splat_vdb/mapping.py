@@ -11,6 +11,7 @@ import time
 
 from typing import Callable, Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 from tqdm.auto import tqdm
@@ -81,3 +82,28 @@ def map_embeddings(
         seconds["contributors"] = seconds.get("contributors", 0.0) + t_contrib
         seconds["lift"] = seconds.get("lift", 0.0) + t_lift
     return acc.result()
+
+
+def store_lifted(store, lifted: LiftedEmbeddings, keep: Tensor, xyz: np.ndarray, rgb: np.ndarray, level: int) -> np.ndarray:
+    """Populate `store` (replacing what it held) with the Gaussians `keep` selects, each under
+    its own index: point id = Gaussian id, so query hits index the model's Gaussians directly.
+    The others (no mask saw them, or see LiftedEmbeddings.kept) have no embedding to store.
+
+    Args:
+        keep: [N] bool; xyz: [N, 3] centres in the store's frame; rgb: [N, 3] colours 0..1,
+            for all N Gaussians.
+    Returns:
+        [M] int64: the ids stored, ascending.
+    """
+    ids = torch.nonzero(keep).flatten().cpu().numpy()
+    store.populate(
+        lifted.normalized()[keep].cpu().numpy(),  # rows in id order
+        xyz=np.asarray(xyz, np.float32)[ids],
+        rgb=np.asarray(rgb)[ids],
+        weight_sum=lifted.weight_sum[keep].cpu().numpy(),
+        n_obs=lifted.n_obs[keep].cpu().numpy(),
+        level=int(level),
+        ids=ids,
+        overwrite=True,
+    )
+    return ids

@@ -68,7 +68,8 @@ import gsplat_patch
 from gsplat_patch import Contributors, contributors_from_meta
 from lang_splat_vdb.cameras import Cameras
 from lang_splat_vdb.gaussians import Gaussians
-from lang_splat_vdb.mapping import ViewSemantics, map_embeddings
+from lang_splat_vdb.lift import check_min_labelled_share
+from lang_splat_vdb.mapping import ViewSemantics, map_embeddings, store_lifted
 from lang_splat_vdb.masks import SAMMasksConfig
 from lang_splat_vdb.reconstruct import (
     DataparserTransform,
@@ -319,6 +320,7 @@ class LangSplatVDBModelConfig(SplatfactoModelConfig):
             return
         if self.contributors_k < 1:
             raise ValueError(f"--pipeline.model.contributors-k must be >= 1; got {self.contributors_k}")
+        check_min_labelled_share(self.min_labelled_share)
         if self.embed_every < 0:
             raise ValueError(f"--pipeline.model.embed-every must be >= 0 (0: only at the end); got {self.embed_every}")
         masks = self.semantics.masks
@@ -581,18 +583,8 @@ def embed_scene(
                          "views show the scene and that the masks are not empty, or lower min_labelled_share")
     opened = open_store(store_cfg, provenance)
     try:
-        # Only the Gaussians some mask saw (the others have no embedding), each under its own
-        # id: point id = Gaussian id, so query hits index the model's Gaussians directly.
-        opened.populate(
-            lifted.normalized()[seen].cpu().numpy(),
-            xyz=transform.to_capture(gaussians.means[seen.to(gaussians.means.device)]).cpu().numpy(),
-            rgb=gaussians.rgb[seen.to(gaussians.rgb.device)].cpu().numpy(),
-            weight_sum=lifted.weight_sum[seen].cpu().numpy(),
-            n_obs=lifted.n_obs[seen].cpu().numpy(),
-            level=semantics.level,
-            ids=torch.nonzero(seen).flatten().cpu().numpy(),
-            overwrite=True,
-        )
+        store_lifted(opened, lifted, seen, transform.to_capture(gaussians.means).cpu().numpy(),
+                     gaussians.rgb.detach().cpu().numpy(), semantics.level)
     except BaseException:
         opened.close()
         raise

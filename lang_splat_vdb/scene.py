@@ -869,15 +869,14 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
     """2D semantics -> contributors + lift -> store, then the run file (last)."""
     import torch
 
-    from lang_splat_vdb.mapping import map_embeddings
+    from lang_splat_vdb.lift import check_min_labelled_share
+    from lang_splat_vdb.mapping import map_embeddings, store_lifted
     from lang_splat_vdb.store import Provenance, StoreConfig, open_store
 
     t0 = time.perf_counter()
     if config.contributors_k < 1:
         raise ValueError(f"contributors_k must be >= 1, got {config.contributors_k}")
-    if not 0.0 <= config.min_labelled_share <= 1.0:
-        raise ValueError(f"min_labelled_share must be in [0, 1] (0 keeps every Gaussian a mask saw), "
-                         f"got {config.min_labelled_share}")
+    check_min_labelled_share(config.min_labelled_share)  # now, not after the 2D semantics
     store_cfg = copy.deepcopy(config.store) if config.store is not None else StoreConfig()
     if store_cfg.backend == "edge" and store_cfg.path is None:
         store_cfg.path = out / "store"
@@ -900,8 +899,7 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
     lifted = map_embeddings(gaussians, cameras, view, dim, K=config.contributors_k, device=device,
                             progress=config.progress, seconds=stage_seconds)
     kept = lifted.kept(config.min_labelled_share)
-    observed = kept.cpu().numpy()
-    n_seen = int(observed.sum())
+    n_seen = int(kept.sum())
     if n_seen == 0:
         raise RunError(f"no Gaussian was seen by any mask (with at least {config.min_labelled_share:.0%} of its weight "
                        "on masked pixels): check that the PLY and the dataset's poses are in the frame given "
@@ -914,22 +912,10 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
         shutil.rmtree(store_cfg.path, ignore_errors=True)
     from lang_splat_vdb.reconstruct import apply_map
 
-    # Only the Gaussians some mask saw (the others have no embedding; see min_labelled_share),
-    # each under its own id: point id = Gaussian id, as ns-train langsplat-vdb stores them.
-    seen = np.flatnonzero(observed)
-    xyz = apply_map(frames["model_to_capture"], gaussians.means.detach().cpu().numpy()[seen])
     store = open_store(store_cfg, provenance)
     try:
-        store.populate(
-            lifted.normalized()[kept].cpu().numpy(),  # rows in id order, as seen
-            xyz=xyz.astype(np.float32),
-            rgb=gaussians.rgb.detach().cpu().numpy()[seen],
-            weight_sum=lifted.weight_sum.cpu().numpy()[seen],
-            n_obs=lifted.n_obs.cpu().numpy()[seen],
-            level=int(config.level),
-            ids=seen,
-            overwrite=True,
-        )
+        store_lifted(store, lifted, kept, apply_map(frames["model_to_capture"], gaussians.means.detach().cpu().numpy()),
+                     gaussians.rgb.detach().cpu().numpy(), config.level)
     finally:
         store.close()
     store_path = None
