@@ -291,6 +291,16 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
     errors = {400: {"model": ErrorOut}, 401: {"model": ErrorOut}, 404: {"model": ErrorOut},
               422: {"model": ErrorOut}, 503: {"model": ErrorOut}}
 
+    def remember(qid: str, key: tuple, answer: Answer) -> None:
+        """Keep the answer under its id (and request), forgetting the least recently used."""
+        with lock:
+            answers[qid] = (key, answer)
+            by_request[key] = qid
+            while len(answers) > keep_answers:
+                old, (old_key, _) = answers.popitem(last=False)
+                if by_request.get(old_key) == old:
+                    del by_request[old_key]
+
     def check_key(key: Optional[str] = Depends(header)) -> None:
         if api_key is None:
             return
@@ -360,13 +370,7 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
             qid = uuid.uuid4().hex
             if shared_queries is not None:
                 _write_request(shared_queries, qid, key)
-            with lock:
-                answers[qid] = (key, answer)
-                by_request[key] = qid
-                while len(answers) > keep_answers:
-                    old, (old_key, _) = answers.popitem(last=False)
-                    if by_request.get(old_key) == old:
-                        del by_request[old_key]
+            remember(qid, key, answer)
         return _response(qid, answer, req.members)
 
     @app.get("/objects/{query_id}/{index}.ply", responses={200: {"content": {"application/octet-stream": {}}}, **errors},
@@ -381,10 +385,7 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
             key = _read_request(shared_queries, query_id)  # asked of another worker
             if key is not None:
                 answer = scene.answer(*key[:4], frame=key[4])
-                with lock:
-                    answers[query_id] = (key, answer)
-                    while len(answers) > keep_answers:
-                        answers.popitem(last=False)
+                remember(query_id, key, answer)
         if answer is None:
             raise _Error(404, f"no query {query_id}: unknown, or forgotten (the service keeps the last {keep_answers}); "
                               f"POST /query again")

@@ -710,9 +710,11 @@ def _drop_pages(mm: np.memmap) -> None:
     raw.madvise(_mmap.MADV_DONTNEED)
 
 
-def _bf16_err(x: np.ndarray) -> np.ndarray:
-    """Bound on the rounding of a bfloat16 result x (8-bit mantissa: half an ulp is 2^-9 |x|)."""
-    return np.abs(x) * 2.0**-8 + 1e-6
+def _residual_score_err(rs: np.ndarray, norms: np.ndarray) -> np.ndarray:
+    """Bound on the error of a residual score q . r computed in bfloat16 (rs, as returned):
+    the output's rounding (8-bit mantissa: half an ulp is 2^-9 |x|, doubled for safety) plus
+    the query's (<= 2^-8 a component, so <= 2^-8 |r| by Cauchy-Schwarz; norms = |r|)."""
+    return np.abs(rs) * 2.0**-8 + 1e-6 + 2.0**-8 * norms
 
 
 def calibrate_margin(embeddings: np.ndarray, emb_rows: np.ndarray, norms: np.ndarray, centroids: np.ndarray,
@@ -1063,7 +1065,7 @@ class IvfIndex:
             rc = self.row_cluster[r]
             rs = torch.mv(block, q_b).float().numpy()
             sc = rs + row_cs[rc]
-            err = _bf16_err(rs) + 2.0**-8 * self.norms[r]  # output rounding + the query's
+            err = _residual_score_err(rs, self.norms[r])
             keep = (sc >= t - err) & in_run[rc]  # gap rows (not of a candidate cluster) never count
             if filt is not None and not filt.is_empty():
                 keep &= self._rows_mask(r, filt)
@@ -1100,7 +1102,7 @@ class IvfIndex:
                 # one query: a matrix-vector product (~1.5x faster than a one-column product)
                 rs = (torch.mv(block, q1)[:, None] if m == 1 else block @ Qb).float().numpy()
                 sc = rs + cs[self.row_cluster[s:e]]
-                err = _bf16_err(rs) + 2.0**-8 * self.norms[s:e, None]  # output rounding + the query's
+                err = _residual_score_err(rs, self.norms[s:e, None])
                 ok = sc >= t - err
                 if filtered:
                     ok &= self._rows_mask(np.arange(s, e), filt)[:, None]
