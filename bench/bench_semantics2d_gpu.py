@@ -91,8 +91,12 @@ SWEEP = {  # name -> (SAMMasksConfig overrides, TF32)
     "encoder+decoder_bf16": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": False}, False),
     "encoder_bf16+low_res": ({"image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": True}, False),
     "all": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, False),
-    "all+batch1024": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
-                       "points_per_batch": 1024}, False),
+    "all+tf32": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, True),
+    "all+tf32+batch1024": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+                            "points_per_batch": 1024}, True),
+    # Not LangSplat's settings: the 4 second-layer crops get a 16x16 point grid instead of 32x32.
+    "all+tf32+crop_points/2": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+                                "crop_n_points_downscale_factor": 2}, True),
 }
 
 
@@ -143,7 +147,7 @@ def main() -> None:
     ap.add_argument("--crop-n-layers", type=int, default=1)
     ap.add_argument("--levels", default="default", help="comma-separated, e.g. whole,part,subpart")
     ap.add_argument("--sam-bf16", action="store_true", help="SAM image encoder under bfloat16 autocast")
-    ap.add_argument("--decoder-bf16", action="store_true", help="SAM prompt encoder + mask decoder under bfloat16 autocast")
+    ap.add_argument("--decoder-bf16", action="store_true", help="SAM mask decoder on a bfloat16 copy of its weights")
     ap.add_argument("--low-res-filters", action="store_true", help="SAM filters and NMS boxes on the 256x256 logits")
     ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls and convolutions (float32 layers)")
     ap.add_argument("--sweep", type=int, default=0, metavar="N",

@@ -21,6 +21,7 @@ Images are numpy arrays [H, W, 3] uint8 RGB, as read from disk.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -263,7 +264,8 @@ class SAMMasksConfig:
     image_encoder_bf16: bool = False
     """Run SAM's image encoder under bfloat16 autocast on CUDA (faster; masks may differ slightly)."""
     mask_decoder_bf16: bool = False
-    """Run SAM's prompt encoder and mask decoder under bfloat16 autocast on CUDA (logits back in float32)."""
+    """Run SAM's mask decoder on a bfloat16 copy of its weights (cast once, no autocast; the prompt
+    encoder stays float32), logits and IoU back in float32. Faster on GPUs; masks may differ slightly."""
     filter_on_low_res: bool = False
     """Compute the stability scores, the empty-mask and crop-edge filters and the boxes for NMS on the
     decoder's 256x256 logits instead of on logits upsampled to the crop (stock SAM). Faster: only the
@@ -322,6 +324,10 @@ class SAMMaskGenerator:
         sam = model if model is not None else load_sam(config.model_type, config.checkpoint, config.random_init)
         sam.to(self.device).eval()
         self.predictor = SamPredictor(sam)
+        # A copy, so that a model shared with other generators keeps its float32 weights.
+        self.decoder = copy.deepcopy(sam.mask_decoder).to(torch.bfloat16) if config.mask_decoder_bf16 else sam.mask_decoder
+        self.decoder_dtype = next(self.decoder.parameters(), torch.empty(0)).dtype
+        self._dense_pe = None
         self.points_per_batch = config.points_per_batch or (256 if self.device.type == "cuda" else 32)
         self.point_grids = build_all_layer_point_grids(
             config.points_per_side, config.crop_n_layers, config.crop_n_points_downscale_factor
@@ -355,21 +361,23 @@ class SAMMaskGenerator:
         use_bf16 = self.config.image_encoder_bf16 and self.device.type == "cuda"
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
             self.predictor.set_image(crop)
-        # The mask decoder runs in float32 (its post-processing thresholds logits at 0).
-        self.predictor.features = self.predictor.features.float()
+        # The mask decoder takes its own dtype (float32 unless mask_decoder_bf16); its logits come
+        # back in float32 either way (the post-processing thresholds them at 0).
+        self.predictor.features = self.predictor.features.to(self.decoder_dtype)
 
     def _decode(self, coords: torch.Tensor, labels: torch.Tensor):
         """Point prompts [B, 1, 2] (input frame) -> SAM's 3 answers a point: low-res logits
         [B, 3, 256, 256] and predicted IoU [B, 3], float32 (SamPredictor.predict_torch without
         its upsampling to the crop, which only the survivors need)."""
-        model = self.predictor.model
-        use_bf16 = self.config.mask_decoder_bf16 and self.device.type == "cuda"
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-            sparse, dense = model.prompt_encoder(points=(coords, labels), boxes=None, masks=None)
-            lowres, iou = model.mask_decoder(
-                image_embeddings=self.predictor.features, image_pe=model.prompt_encoder.get_dense_pe(),
-                sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense, multimask_output=True,
-            )
+        prompts = self.predictor.model.prompt_encoder
+        if self._dense_pe is None:  # the same for every prompt and crop
+            self._dense_pe = prompts.get_dense_pe().to(self.decoder_dtype)
+        sparse, dense = prompts(points=(coords, labels), boxes=None, masks=None)
+        lowres, iou = self.decoder(
+            image_embeddings=self.predictor.features, image_pe=self._dense_pe,
+            sparse_prompt_embeddings=sparse.to(self.decoder_dtype), dense_prompt_embeddings=dense.to(self.decoder_dtype),
+            multimask_output=True,
+        )
         return lowres.float(), iou.float()
 
     def _crop_candidates(self, image: np.ndarray, box: List[int], layer: int, crop_id: int) -> dict:

@@ -52,10 +52,10 @@ class _PointPrompts(torch.nn.Module):
     """Hands the point coordinates through to the decoder."""
 
     def forward(self, points, boxes, masks):
-        return points[0].float(), None
+        return points[0].float(), torch.zeros(points[0].shape[0], 1)  # tensors, as SAM's PromptEncoder gives
 
     def get_dense_pe(self):
-        return None
+        return torch.zeros(1)
 
 
 class _ColourRegions(torch.nn.Module):
@@ -262,6 +262,33 @@ def test_random_weights_sam_runs():
     masks = SAMMaskGenerator(cfg, model=tiny_sam())(make_image())
     assert masks.label_maps.shape == (1, 96, 128)
     assert masks.segmentations.shape[1:] == (96, 128)
+
+
+def test_bfloat16_decoder_gives_nearly_the_same_logits_and_leaves_the_shared_model_alone():
+    """mask_decoder_bf16 decodes with a bfloat16 copy of SAM's decoder: the low-res logits and
+    IoU predictions match the float32 decoder's to bfloat16 precision, and the model passed in
+    (which other generators may share) keeps its float32 weights."""
+    sam = tiny_sam(seed=1)
+    kw = dict(points_per_side=4, crop_n_layers=0, pred_iou_thresh=0.0, stability_score_thresh=0.0, device="cpu")
+    full = SAMMaskGenerator(SAMMasksConfig(**kw), model=sam)
+    half = SAMMaskGenerator(SAMMasksConfig(mask_decoder_bf16=True, **kw), model=sam)
+    assert half.decoder_dtype == torch.bfloat16
+    assert all(p.dtype == torch.float32 for p in sam.mask_decoder.parameters())
+    crop = make_image(seed=2)
+    coords = torch.tensor([[[40.0, 30.0]], [[200.0, 120.0]], [[128.0, 100.0]]])
+    labels = torch.ones(3, 1, dtype=torch.int)
+    out = []
+    for gen in (full, half):
+        gen._set_image(crop)
+        out.append(gen._decode(gen.predictor.transform.apply_coords_torch(coords, crop.shape[:2]), labels))
+        gen.predictor.reset_image()
+    (lo32, iou32), (lo16, iou16) = out
+    assert lo16.dtype == torch.float32 and lo16.shape == lo32.shape == (3, 3, 64, 64)
+    scale = lo32.abs().max()
+    assert (lo16 - lo32).abs().max() < 0.05 * scale
+    assert torch.corrcoef(torch.stack([lo16.flatten(), lo32.flatten()]))[0, 1] > 0.999
+    assert (iou16 - iou32).abs().max() < 0.05 * iou32.abs().max()
+    assert len(half(make_image())) > 0
 
 
 def test_random_sam_with_default_thresholds_gives_no_masks_not_an_error():
