@@ -538,7 +538,9 @@ def run_upsert_costs(data, truth, args):
     EdgeStore._upsert_batches builds them, batches of 4096, a flush every 65536) over the
     first min(N, 200k) Gaussians, per point, for the payload the store writes and for
     smaller ones; and the Points' construction alone (the bindings' conversion, no engine).
-    Not store settings: what a smaller Qdrant payload would save."""
+    Not store settings: what a smaller Qdrant payload would save. Also the conversion's
+    cost per payload value by Python type, and how much of `shard.update` leaves the GIL
+    to other threads."""
     sys.path.insert(0, str(ROOT))
     import qdrant_edge as qe
 
@@ -585,12 +587,69 @@ def run_upsert_costs(data, truth, args):
                                         "cpu": 1e6 * (time.process_time() - c) / n}
             shard.close()
             shutil.rmtree(root, ignore_errors=True)
+    res["us_per_payload_value"] = payload_value_costs(qe)
+    res["update_share_gil_free"] = update_share_gil_free(qe, shell._edge_config(), emb, A, args.workdir)
     res["layouts"] = {"store": "x, y, z, rgb (0xRRGGBB), weight_sum, n_obs, level as scalars (what the store writes)",
                       "lists": "xyz [3 floats], rgb [3 ints], weight_sum, n_obs, level (the store's first layout)",
                       "packed_list": "one key: [x, y, z, r, g, b, weight_sum, n_obs, level]",
                       "filters": "weight_sum, n_obs, level only (the fields Qdrant-side filters use)",
                       "none": "no payload"}
     return res
+
+
+def payload_value_costs(qe, keys: int = 10, reps: int = 20000) -> dict:
+    """CPU microseconds the bindings take to convert one payload value, by Python type:
+    Points with `keys` values of one type, less a Point with an empty payload."""
+    vec = memoryview(np.ones(4, np.float32))
+
+    def cost(payload):
+        for _ in range(reps // 10):
+            qe.Point(0, vec, payload)
+        c = time.process_time()
+        for _ in range(reps):
+            qe.Point(0, vec, payload)
+        return 1e6 * (time.process_time() - c) / reps
+
+    empty = cost({})
+    values = {"bool": True, "unsigned_int": 7, "negative_int": -7, "float": 1.5, "str": "abc",
+              "list_of_3_floats": [1.5, 2.5, 3.5], "dict_of_1_int": {"a": 7}}
+    return {name: (cost({f"k{i}": v for i in range(keys)}) - empty) / keys for name, v in values.items()}
+
+
+def update_share_gil_free(qe, config, emb, A, workdir, batches: int = 8) -> float:
+    """Share of `shard.update`'s wall time during which another Python thread ran: a
+    thread counts in a loop beside the updates, against its count in the same time alone
+    (1: update releases the GIL throughout; 0: it holds it)."""
+    import threading
+
+    from lang_splat_vdb import store as st
+
+    root = Path(tempfile.mkdtemp(prefix="bench_gil_", dir=workdir))
+    shard = qe.EdgeShard.create(str(root / "q"), config)
+    ops = [qe.UpdateOperation.upsert_points([qe.Point(i, memoryview(v), p) for i, v, p in
+                                             zip(range(s, s + 4096), emb[s:s + 4096], st._payload_dicts(A, s, s + 4096))])
+           for s in range(0, batches * 4096, 4096)]
+    count, stop = [0], threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            count[0] += 1
+
+    th = threading.Thread(target=spin)
+    th.start()
+    time.sleep(0.2)
+    c0, t0 = count[0], time.perf_counter()
+    time.sleep(0.2)  # the spinner alone
+    rate_alone = (count[0] - c0) / (time.perf_counter() - t0)
+    c0, t0 = count[0], time.perf_counter()
+    for op in ops:
+        shard.update(op)
+    rate_beside = (count[0] - c0) / (time.perf_counter() - t0)
+    stop.set()
+    th.join()
+    shard.close()
+    shutil.rmtree(root, ignore_errors=True)
+    return float(rate_beside / rate_alone)
 
 
 def _store_variant(variant: str) -> dict:

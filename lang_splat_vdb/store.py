@@ -449,7 +449,10 @@ def _payload_dicts(arrays: dict, s: int, e: int) -> list[dict]:
 
     Flat scalars because the bindings convert each payload value by trying bool, then
     unsigned, signed, float, string, list, dict in turn, and every failed try costs ~1 us:
-    an int costs one failure, a float three, a list five before its items. This layout
+    an int costs one failure, a float three, a list five before its items (measured a value:
+    bool 0.09 us, unsigned int 0.9, float 2.1, str 2.8, a list of 3 floats 10.4). Nothing
+    in qdrant-edge-py 0.9.0 takes a payload another way (no JSON or bytes payload, no
+    typed payload object; set_payload gives many points one payload). This layout
     (4 floats and 3 ints) costs ~15 us a point against ~25 us for xyz and rgb as lists
     (bench_store.py --methods upsert_costs); x, y, z as keys also let Qdrant filter a box.
     """
@@ -598,7 +601,8 @@ def build_ivf(embeddings: np.ndarray, out_dir: Path, *, ids: np.ndarray | None =
     inv_norm = np.empty(n, np.float32)
     for s in range(0, n, _BLOCK):
         block = torch.from_numpy(np.array(embeddings[s:s + _BLOCK], dtype=np.float32))
-        inv = torch.rsqrt(torch.einsum("nd,nd->n", block, block).clamp_min(1e-24))
+        # vector_norm: ~14x faster than einsum("nd,nd->n") here (1.6 against 23 ms a block)
+        inv = torch.linalg.vector_norm(block, dim=1).clamp_min(1e-12).reciprocal()
         inv_norm[s:s + len(block)] = inv.numpy()
         coarse[s:s + len(block)] = _nearest(block.mul_(inv[:, None]).to(torch.bfloat16), C1).numpy()
         del block
@@ -1379,7 +1383,10 @@ class EdgeStore:
         Measured and not taken: batches of 16384 (no faster), payload set afterwards with
         one set_payload per level value (the engine's set_payload costs more than the
         conversion saved), payload storage in RAM (no faster), upserting from a second
-        thread (the bindings hold the GIL: slower)."""
+        thread (the bindings hold the GIL: slower), a writer thread that applies each batch
+        while this one converts the next (`shard.update` holds the GIL for most of its
+        time: 400k points with the IVF beside them took 17.8-18.4 s against 17.7-18.6 s),
+        a GIL switch interval of 20-100 ms instead of 5 (within the run-to-run noise)."""
         qe, c = self._qe, self.config
         bs = max(1, int(c.batch_size))
         flush_every = max(bs, int(c.flush_every))
