@@ -33,6 +33,8 @@ import numpy as np
 import torch
 import tyro
 
+from lang_splat_vdb.sam_decoder import PointPromptDecoder, layout_problem
+
 # SAM's three answers to one point prompt, in the order of its mask tokens, named as LangSplat
 # names them (its "s", "m", "l" masks): SAM learnt them as nested guesses, answer 0 usually
 # the smallest region (subpart) and 2 the largest (whole object).
@@ -324,9 +326,15 @@ class SAMMaskGenerator:
         sam = model if model is not None else load_sam(config.model_type, config.checkpoint, config.random_init)
         sam.to(self.device).eval()
         self.predictor = SamPredictor(sam)
-        # A copy, so that a model shared with other generators keeps its float32 weights.
-        self.decoder = copy.deepcopy(sam.mask_decoder).to(torch.bfloat16) if config.mask_decoder_bf16 else sam.mask_decoder
-        self.decoder_dtype = next(self.decoder.parameters(), torch.empty(0)).dtype
+        # SAM's decoder specialised to many points on one image (sam_decoder.py), reading its own
+        # copy of the weights: a model shared with other generators keeps its float32 ones.
+        self._points_decoder = layout_problem(sam.mask_decoder) is None
+        if self._points_decoder:
+            self.decoder = PointPromptDecoder(sam.mask_decoder, torch.bfloat16 if config.mask_decoder_bf16 else None)
+            self.decoder_dtype = self.decoder.dtype
+        else:  # a decoder of another layout (e.g. a test's stand-in) runs its own forward
+            self.decoder = copy.deepcopy(sam.mask_decoder).to(torch.bfloat16) if config.mask_decoder_bf16 else sam.mask_decoder
+            self.decoder_dtype = next(self.decoder.parameters(), torch.empty(0)).dtype
         self._dense_pe = None
         self.points_per_batch = config.points_per_batch or (256 if self.device.type == "cuda" else 32)
         self.point_grids = build_all_layer_point_grids(
@@ -373,11 +381,15 @@ class SAMMaskGenerator:
         if self._dense_pe is None:  # the same for every prompt and crop
             self._dense_pe = prompts.get_dense_pe().to(self.decoder_dtype)
         sparse, dense = prompts(points=(coords, labels), boxes=None, masks=None)
-        lowres, iou = self.decoder(
-            image_embeddings=self.predictor.features, image_pe=self._dense_pe,
-            sparse_prompt_embeddings=sparse.to(self.decoder_dtype), dense_prompt_embeddings=dense.to(self.decoder_dtype),
-            multimask_output=True,
-        )
+        if self._points_decoder:
+            # No mask input: the dense prompt is the no-mask embedding, one for every point.
+            lowres, iou = self.decoder(self.predictor.features, self._dense_pe, sparse, dense[:1])
+        else:
+            lowres, iou = self.decoder(
+                image_embeddings=self.predictor.features, image_pe=self._dense_pe,
+                sparse_prompt_embeddings=sparse.to(self.decoder_dtype), dense_prompt_embeddings=dense.to(self.decoder_dtype),
+                multimask_output=True,
+            )
         return lowres.float(), iou.float()
 
     def _crop_candidates(self, image: np.ndarray, box: List[int], layer: int, crop_id: int) -> dict:
