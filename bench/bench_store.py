@@ -8,7 +8,8 @@ queries point at one object and their best match is ~0.37 cosine, as CLIP text/i
 Methods, each run in its own child process so that its peak RSS is its own:
 - numpy: exact float32 matmul over every Gaussian (the reference for recall).
 - plain: Qdrant Edge with its default HNSW over every Gaussian (the paper's set-up).
-- store: lang_splat_vdb.store with its default config (Qdrant Edge + IVF beside it).
+- store: lang_splat_vdb.store with its default config (Qdrant Edge + IVF beside it; on
+  this machine two processes feed Qdrant, a shard each, while the IVF is built).
 - qdrant_*: other Qdrant Edge engine settings (quantization with rescoring, exact scan).
 
     python bench/bench_store.py --n 100000 --repeats 7 --methods \
@@ -23,9 +24,10 @@ Methods, each run in its own child process so that its peak RSS is its own:
 
 Timings on a shared 2-core machine are noisy: medians of repeated queries are reported,
 with the load average before, during (sampled every 5 s) and after each method, and
-process CPU times (steadier than wall time). "comparison" in the JSON puts each store run
-beside plain (population time as a fraction of plain's) and exact numpy. The store's
-child also samples its RSS (anonymous and file-backed) through population, phase by phase.
+process CPU times (steadier than wall time; the store's includes its feeding processes').
+"comparison" in the JSON puts each store run beside plain (population time as a fraction of
+plain's) and exact numpy. The store's child also samples its RSS (anonymous and
+file-backed) and its feeding processes' private memory through population, phase by phase.
 Generated data is cached in $LSVDB_BENCH_CACHE (default /tmp/lsvdb_bench_cache: 2 GB at 1M).
 """
 
@@ -160,17 +162,33 @@ def rss_gb() -> float:
 class RssSampler:
     """RSS of this process every `every` seconds on a thread, split into anonymous memory
     (heap: arrays, torch, the engine's buffers) and file-backed pages (memory-mapped input,
-    the IVF's and Qdrant's files), so that a peak can be put down to a phase."""
+    the IVF's and Qdrant's files), so that a peak can be put down to a phase; and, every
+    `children_every` seconds (reading smaps_rollup costs ~20 ms), the private memory of
+    its child processes (the store's feeding processes): what they hold that this process
+    does not also map (their RSS counts the input and the pages forked from this process,
+    shared with it). This RSS plus that is the population's footprint."""
 
-    def __init__(self, every: float = 0.1):
+    def __init__(self, every: float = 0.1, children_every: float = 2.0):
         import threading
 
-        self.every, self.samples, self._stop = every, [], threading.Event()
+        self.every, self.children_every, self.samples, self._stop = every, children_every, [], threading.Event()
         self.t0 = time.perf_counter()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
+    @staticmethod
+    def _children_private_kb() -> int:
+        total = 0
+        for pid in [pid for task in Path("/proc/self/task").iterdir() for pid in (task / "children").read_text().split()]:
+            try:
+                with open(f"/proc/{pid}/smaps_rollup") as f:
+                    total += sum(int(line.split()[1]) for line in f if line.startswith(("Private_Clean", "Private_Dirty")))
+            except OSError:  # it has just exited
+                pass
+        return total
+
     def _run(self):
+        kids_kb, kids_at = 0, -float("inf")
         while not self._stop.is_set():
             kb = {}
             with open("/proc/self/status") as f:
@@ -178,8 +196,11 @@ class RssSampler:
                     key = line.split(":")[0]
                     if key in ("VmRSS", "RssAnon", "RssFile", "RssShmem"):
                         kb[key] = int(line.split()[1])
-            self.samples.append((time.perf_counter() - self.t0, kb.get("VmRSS", 0) / 2**20,
-                                 kb.get("RssAnon", 0) / 2**20, (kb.get("RssFile", 0) + kb.get("RssShmem", 0)) / 2**20))
+            now = time.perf_counter() - self.t0
+            if now - kids_at >= self.children_every:
+                kids_kb, kids_at = self._children_private_kb(), now
+            self.samples.append((now, kb.get("VmRSS", 0) / 2**20, kb.get("RssAnon", 0) / 2**20,
+                                 (kb.get("RssFile", 0) + kb.get("RssShmem", 0)) / 2**20, kids_kb / 2**20))
             self._stop.wait(self.every)
 
     def stop(self):
@@ -188,18 +209,28 @@ class RssSampler:
         return self
 
     def peaks(self, start: float = 0.0, end: float = float("inf")) -> dict:
-        """Peak total / anonymous / file-backed RSS (GB) between start and end seconds."""
+        """Peak total / anonymous / file-backed RSS (GB) between start and end seconds, the
+        children's private memory, and this process's RSS plus that (the footprint)."""
         win = [s for s in self.samples if start <= s[0] <= end] or self.samples[-1:]
-        return {"rss_gb": max(s[1] for s in win), "anon_gb": max(s[2] for s in win), "file_gb": max(s[3] for s in win)}
+        return {"rss_gb": max(s[1] for s in win), "anon_gb": max(s[2] for s in win), "file_gb": max(s[3] for s in win),
+                "children_private_gb": max(s[4] for s in win),
+                "rss_with_children_private_gb": max(s[1] + s[4] for s in win)}
 
     def timeline(self, step: float = 1.0) -> list:
-        """Samples thinned to about one per `step` seconds: [s, rss, anon, file] (GB)."""
+        """Samples thinned to about one per `step` seconds: [s, rss, anon, file, children's
+        private] (GB)."""
         out, last = [], -step
         for s in self.samples:
             if s[0] - last >= step:
                 out.append([round(v, 3) for v in s])
                 last = s[0]
         return out
+
+
+def children_cpu_s() -> float:
+    """CPU seconds of this process's children that have been waited for."""
+    t = os.times()
+    return t.children_user + t.children_system
 
 
 def du_gb(path: Path) -> float:
@@ -391,16 +422,18 @@ def run_store(data, truth, args, variant="default"):
     sampler = RssSampler()
     t0 = time.perf_counter()
     c0 = time.process_time()
+    k0 = children_cpu_s()
     store = st.open_store(cfg, prov)
     p0 = time.perf_counter() - sampler.t0
     store.populate(X, xyz=data["xyz"], rgb=data["rgb"], weight_sum=data["weight_sum"], n_obs=data["n_obs"],
                    level=data["level"])
     res["population_s"] = time.perf_counter() - t0
-    res["population_cpu_s"] = time.process_time() - c0  # all threads of the process
+    res["population_cpu_s"] = time.process_time() - c0 + children_cpu_s() - k0  # all threads, and the feeders
     sampler.stop()
     tm = store.last_population_timings
     res.update({f"population_{k}": v for k, v in tm.items()})
     res["peak_rss_build_gb"] = peak_rss_gb()
+    res["peak_rss_build_with_children_gb"] = sampler.peaks()["rss_with_children_private_gb"]
     res["rss_before_populate_gb"] = rss0  # torch and the payload arrays; the embeddings are not touched yet
     res["peak_rss_build_minus_input_gb"] = res["peak_rss_build_gb"] - rss0
     # Where the memory goes, phase by phase (seconds from the start of populate): the
@@ -535,7 +568,7 @@ def relevancy_figures(store, Q, repeats: int) -> dict:
 
 def run_upsert_costs(data, truth, args):
     """Where population time goes: the store's upsert loop alone (Points built as
-    EdgeStore._upsert_batches builds them, batches of 4096, a flush every 65536) over the
+    EdgeStore._feed_shard builds them, batches of 4096, a flush every 65536) over the
     first min(N, 200k) Gaussians, per point, for the payload the store writes and for
     smaller ones; and the Points' construction alone (the bindings' conversion, no engine).
     Not store settings: what a smaller Qdrant payload would save. Also the conversion's

@@ -43,11 +43,12 @@ query and all its negatives), and `populate(..., ids=...)` stores only some Gaus
 
 Population time (1M x 512, bench/bench_store.py) is almost all the bindings' conversion of
 each Point to the engine's types (~23 us: ~8 for 512 floats, ~15 for the payload) and the
-engine's write (~10 us), on one core, whatever the index: the bindings hold the GIL
-throughout (a second upserting thread only adds switching), and a larger batch or
-set_payload afterwards does not help (bench notes in _upsert_batches). The IVF is built
-meanwhile on the other core from the caller's arrays. Qdrant's own HNSW would add minutes:
-not built.
+engine's write (~10 us), whatever the index, holding the GIL throughout: a second
+upserting thread only adds switching, and a larger batch or set_payload afterwards does not
+help (bench notes in _feed_shard). So a large population is fed by several forked
+processes (`StoreConfig.upsert_processes`, one per core by default), each into a Qdrant
+shard of its own (a shard folder has one owner), while this process builds the IVF from the
+caller's arrays; reads merge the shards. Qdrant's own HNSW would add minutes: not built.
 
 Only one process may open an edge store at a time (Qdrant Edge locks its write-ahead log):
 the viewer, CLI and HTTP service share one open store, or open it read-only
@@ -62,6 +63,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import threading
 import time
 import warnings
@@ -134,6 +136,13 @@ class StoreConfig:
     """Qdrant's write-ahead log. Population does not need it: each batch is flushed before
     it is recorded as stored, so a kill loses nothing recorded either way; the log would
     write every vector twice and hold a copy in memory until flushed."""
+    upsert_processes: int | None = None
+    """Processes that feed Qdrant while populating, each into a shard of its own
+    (`<path>/qdrant/<k>`); reads merge the shards. The bindings convert each point holding
+    the GIL (~34 us), so one process upserts at most ~30k points/s whatever the cores.
+    None: one per CPU core (at most 8) and per 50,000 points, on Linux (elsewhere 1).
+    1: one shard in `<path>/qdrant`, fed by this process (the layout of older stores).
+    A store keeps the shards its population began with (a resumed population too)."""
     batch_size: int = 4096
     flush_every: int = 65536
     """Without the WAL: points written between flushes to disk while populating. Progress
@@ -1141,6 +1150,66 @@ def _ivf_hits(ivf: IvfIndex, Q, thr, lim, filt, margin: float, with_payload: boo
 # ----------------------------------------------------------------------------- Qdrant Edge
 
 
+_POINTS_PER_PROCESS = 50_000  # a population gets no more feeder processes than this many points each
+
+
+def _upsert_process_count(setting: int | None, n: int) -> int:
+    """How many processes, and shards, a population of n points gets (see
+    StoreConfig.upsert_processes)."""
+    if setting is None:
+        if not sys.platform.startswith("linux"):  # no PR_SET_PDEATHSIG: a child could outlive us
+            return 1
+        setting = min(8, os.cpu_count() or 1, n // _POINTS_PER_PROCESS)
+    elif int(setting) < 1:
+        raise StoreError(f"StoreConfig.upsert_processes={setting}: give 1 or more, or None (one per core)")
+    return max(1, min(int(setting), n))
+
+
+def _population_parts(manifest: dict) -> list[dict]:
+    """Each shard's part of the manifest's population: its folder, its rows [start, end),
+    and `done` (the rows before it are stored). A population recorded before stores had
+    several shards is one part."""
+    pop = manifest.get("population") or {}
+    if "shards" in pop:
+        return [dict(part) for part in pop["shards"]]
+    rels = manifest.get("shards") or ["qdrant"]
+    return [{"path": rels[0], "rows": [0, int(pop.get("n_total", 0))], "done": int(pop.get("done", 0))}]
+
+
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel kill this child process when its parent dies (Linux's
+    PR_SET_PDEATHSIG), so that no orphan goes on writing a shard or holding its lock."""
+    import ctypes
+    import signal
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before that took effect
+        os._exit(1)
+
+
+def _stop_feeders(children: dict) -> None:
+    """Kill and reap the feeder processes still in `children` ({pipe: (k, process)})."""
+    for conn, (_, proc) in list(children.items()):
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
+        conn.close()
+    children.clear()
+
+
+def _peak_rss_gb() -> float | None:
+    """This process's peak resident memory (VmHWM), GiB; None where /proc is missing."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return None
+
+
 def _claim(root: Path):
     """An exclusive lock on the store folder, held while the store is open.
 
@@ -1163,11 +1232,17 @@ def _claim(root: Path):
 
 
 class EdgeStore:
-    """The embedded store: a Qdrant Edge shard in `<path>/qdrant`, plus `<path>/ivf`.
+    """The embedded store: Qdrant Edge shards, plus the IVF index in `<path>/ivf`.
 
-    `<path>/manifest.json` records the provenance, the engine settings, and how far a
-    population got; it is rewritten atomically after every persisted batch.
+    One shard in `<path>/qdrant`, or, when several processes fed it
+    (`StoreConfig.upsert_processes`), one per process in `<path>/qdrant/<k>`, each holding
+    a contiguous slice of the population's rows; every read merges them. `self.shards`
+    are the open shards (`self.shard` the only one of a one-shard store).
+    `<path>/manifest.json` records the provenance, the engine settings, the shard folders
+    and how far the population got in each; it is rewritten atomically whenever a shard
+    has persisted more points.
     """
+
 
     def __init__(self, config: StoreConfig, provenance: Provenance):
         import qdrant_edge as qe
@@ -1181,14 +1256,13 @@ class EdgeStore:
         self.dim = int(provenance.encoder_dim)
         self.root = Path(config.path)
         self.manifest_path = self.root / "manifest.json"
-        self.shard_path = self.root / "qdrant"
         self.ivf_path = self.root / "ivf"
         self._ivf: IvfIndex | None = None
         self._lock = threading.Lock()
         self.last_population_timings: dict[str, float] = {}
         self._owner = None
-        self.shard = None
-        self._reopen_points = 131_072  # see _upsert_batches: ~1.2 KB a point stays mapped until a reopen
+        self.shards: list = []
+        self._reopen_points = 131_072  # see _feed_shard: ~1.2 KB a point stays mapped until a reopen
         if self.manifest_path.exists() or not (self.root.exists() and any(self.root.iterdir())):
             self.root.mkdir(parents=True, exist_ok=True)
             self._owner = _claim(self.root)
@@ -1199,7 +1273,7 @@ class EdgeStore:
             raise
 
     def _open(self) -> None:
-        qe, provenance = self._qe, self.provenance
+        provenance = self.provenance
         if self.manifest_path.exists():
             try:
                 self.manifest = json.loads(self.manifest_path.read_text())
@@ -1210,20 +1284,30 @@ class EdgeStore:
                 raise StoreError(f"{self.root} is not a lang-splat-vdb store (format {self.manifest.get('format')!r})")
             _check_provenance(self.manifest["provenance"], provenance, str(self.root))
             self._check_engine()
-            if not self.shard_path.is_dir():
-                raise StoreError(f"{self.root} has a manifest but no Qdrant shard folder {self.shard_path}: the store is "
-                                 f"damaged; delete {self.root} and populate it again")
-            self.shard = self._load_shard()
+            self.manifest.setdefault("shards", ["qdrant"])  # stores made before upsert_processes: one shard
+            for rel in self.manifest["shards"]:
+                if not (self.root / rel).is_dir():
+                    raise StoreError(f"{self.root} has a manifest but no Qdrant shard folder {self.root / rel}: the "
+                                     f"store is damaged; delete {self.root} and populate it again")
+            self._load_shards()
             self._check_count()
         else:
             if self._owner is None:
                 raise StoreError(f"{self.root} exists, is not empty and has no manifest.json: not a store (or a damaged "
                                  f"one). Point StoreConfig.path at an empty or new folder.")
+            # The shards are made when a population begins: their number depends on its size.
             self.manifest = {"format": FORMAT, "provenance": dataclasses.asdict(provenance), "dim": self.dim,
                              "distance": "cosine", "payload_layout": PAYLOAD_LAYOUT, "engine": self._engine_record(),
-                             "generation": 0, "population": None}
-            self.shard = qe.EdgeShard.create(str(self.shard_path), self._edge_config())
+                             "generation": 0, "shards": [], "population": None}
             _write_json_atomic(self.manifest_path, self.manifest)
+
+    @property
+    def shard(self):
+        """The Qdrant shard of a one-shard store (for direct engine calls)."""
+        if len(self.shards) != 1:
+            raise StoreError(f"the store at {self.root} has {len(self.shards)} Qdrant shards, not one "
+                             f"({self.manifest.get('shards')}): use store.shards")
+        return self.shards[0]
 
     # --- engine settings
 
@@ -1277,24 +1361,34 @@ class EdgeStore:
         return qe.EdgeConfig(vectors=vec, hnsw_config=hnsw, quantization_config=quant, optimizers=opt,
                              wal_enabled=c.wal)
 
-    def _load_shard(self):
+    def _load_shard(self, folder: Path):
         try:
-            return self._qe.EdgeShard.load(str(self.shard_path))
+            return self._qe.EdgeShard.load(str(folder))
         except Exception as e:  # noqa: BLE001  (the bindings raise plain Exception subclasses)
             msg = str(e)
             if "WouldBlock" in msg or "lock" in msg.lower():
                 raise StoreError(f"the store at {self.root} is open in another process (or twice in this one): "
                                  f"Qdrant Edge allows one owner. Close it there, or query through that owner.") from e
-            raise StoreError(f"cannot load the Qdrant shard in {self.shard_path} ({msg}): the store is damaged; delete "
+            raise StoreError(f"cannot load the Qdrant shard in {folder} ({msg}): the store is damaged; delete "
                              f"{self.root} and populate it again") from e
 
+    def _load_shards(self) -> None:
+        self._close_shards()
+        for rel in self.manifest["shards"]:
+            self.shards.append(self._load_shard(self.root / rel))
+
+    def _close_shards(self) -> None:
+        while self.shards:
+            self.shards.pop().close()
+
     def _check_count(self) -> None:
-        pop = self.manifest.get("population") or {}
-        done = int(pop.get("done", 0))
-        have = self.count()
-        if have < done:
-            raise StoreError(f"the Qdrant shard in {self.shard_path} holds {have} points but the manifest says {done} "
-                             f"were stored: the store is damaged; delete {self.root} and populate it again")
+        for rel, part, shard in zip(self.manifest["shards"], _population_parts(self.manifest), self.shards):
+            done = part["done"] - part["rows"][0]
+            have = int(shard.count(self._qe.CountRequest(exact=True)))
+            if have < done:
+                raise StoreError(f"the Qdrant shard in {self.root / rel} holds {have} points but the manifest says "
+                                 f"{done} were stored there: the store is damaged; delete {self.root} and populate "
+                                 f"it again")
 
     # --- population
 
@@ -1306,10 +1400,14 @@ class EdgeStore:
         capture frame; rgb [N, 3] in 0..1; weight_sum [N]; n_obs [N]; level [N] or one int.
         ids [N]: the Gaussian index of each row (distinct, >= 0), to store only some
         Gaussians (e.g. those a mask saw); default 0..N-1. Point id = Gaussian index either way.
-        Calling it again with the same inputs after a crash or kill continues after the last
-        flushed batch (a re-sent batch overwrites the same ids: nothing is duplicated).
-        A complete store with the same inputs is left as it is; different inputs need
-        overwrite=True (or another path).
+        Calling it again with the same inputs after a crash or kill continues each shard
+        after its last flushed batch (a re-sent batch overwrites the same ids: nothing is
+        duplicated). A complete store with the same inputs is left as it is; different
+        inputs need overwrite=True (or another path).
+
+        With several shards (StoreConfig.upsert_processes), a forked child process feeds
+        each, sharing the inputs copy-on-write, while this process builds the IVF; a child
+        dies with this process (no orphan keeps a shard), and its error is raised here.
         """
         t0, c0 = time.perf_counter(), time.thread_time()
         emb, arrays, point_ids = _validated_inputs(embeddings, xyz, rgb, weight_sum, n_obs, level, self.dim, ids)
@@ -1322,38 +1420,75 @@ class EdgeStore:
             if self.config.resolved_index() == "ivf":
                 self._ensure_ivf(emb, arrays, point_ids)
             return
-        start = _start_population(self.manifest, pop, fp, n)
+        parts = self._new_shards(n) if pop is None else _population_parts(self.manifest)
+        _start_population(self.manifest, pop, fp, n)
+        self.manifest["population"]["shards"] = parts
         _write_json_atomic(self.manifest_path, self.manifest)
-        timings: dict[str, float] = {"validate_s": time.perf_counter() - t0}
-        with _torch_threads(1):  # one core builds the IVF, the other feeds Qdrant
-            t1, c1 = time.perf_counter(), time.thread_time()
-            ivf_thread, ivf_error = self._start_ivf_build(emb, arrays, point_ids, timings)
-            self._upsert_batches(emb, arrays, point_ids, start, n)
-            self.shard.flush()
-            timings["upsert_s"] = time.perf_counter() - t1
-            timings["upsert_cpu_s"] = time.thread_time() - c1  # this thread only
-            if self.config.resolved_index() != "ivf" or self.config.quantization != "none":
-                t = time.perf_counter()
-                self._index_in_qdrant()
-                timings["qdrant_index_s"] = time.perf_counter() - t
+        timings: dict = {"validate_s": time.perf_counter() - t0, "upsert_processes": len(parts)}
+        index_in_qdrant = self.config.resolved_index() != "ivf" or self.config.quantization != "none"
+        todo = [k for k, p in enumerate(parts) if p["done"] < p["rows"][1] or index_in_qdrant]
+        pop_now = self.manifest["population"]
+
+        def stored(k: int, done: int) -> None:  # shard k holds rows up to `done` for good
+            parts[k]["done"] = done
+            pop_now["done"] = sum(p["done"] - p["rows"][0] for p in parts)
+            _write_json_atomic(self.manifest_path, self.manifest)
+
+        self._close_shards()  # each shard is written by one handle: its feeder's
+        ivf_thread, ivf_error = None, []
+        try:
+            # The IVF takes the cores the feeders leave (one at least).
+            with _torch_threads(max(1, (os.cpu_count() or 1) - len(parts))):
+                t1 = time.perf_counter()
+                if len(parts) == 1:
+                    ivf_thread, ivf_error = self._start_ivf_build(emb, arrays, point_ids, timings)
+                    with _progress_bar(n, pop_now["done"], self.config.progress, "store") as bar:
+                        c1 = time.thread_time()
+                        for k in todo:
+                            self._feed_shard(self.root / parts[k]["path"], emb, arrays, point_ids, parts[k]["done"],
+                                             parts[k]["rows"][1], index_in_qdrant,
+                                             lambda kind, v, k=k: bar.update(v) if kind == "upserted" else stored(k, v))
+                        timings["upsert_cpu_s"] = time.thread_time() - c1  # this thread only
+                else:  # fork before the IVF thread starts: a child gets no lock that thread holds
+                    children = self._start_feeders(todo, parts, emb, arrays, point_ids, index_in_qdrant)
+                    ivf_thread, ivf_error = self._start_ivf_build(emb, arrays, point_ids, timings)
+                    with _progress_bar(n, pop_now["done"], self.config.progress, "store") as bar:
+                        stats = self._wait_for_feeders(children, parts, lambda k, kind, v: (
+                            bar.update(v) if kind == "upserted" else stored(k, v)))
+                    timings["upsert_cpu_s"] = sum(s["cpu_s"] for s in stats)  # the children's
+                    timings["upsert_children"] = stats
+                timings["upsert_s"] = time.perf_counter() - t1
+        finally:
+            # Also after a failure: a build left running would race the next populate's for ivf.tmp.
             if ivf_thread is not None:
                 t = time.perf_counter()
                 ivf_thread.join()
                 timings["ivf_wait_s"] = time.perf_counter() - t
-                if ivf_error:
-                    raise ivf_error[0]
-        self.manifest["population"]["complete"] = True
+            self._load_shards()  # reopened: writing's pages leave the RSS (~1 KB a point otherwise)
+        if ivf_error:
+            raise ivf_error[0]
+        pop_now["complete"] = True
         _write_json_atomic(self.manifest_path, self.manifest)
-        # Reopening unmaps the pages that writing touched (~1 KB a point in RSS otherwise).
-        self.shard.close()
-        self.shard = self._load_shard()
         timings["total_s"] = time.perf_counter() - t0
         timings["total_cpu_s_main_thread"] = time.thread_time() - c0
         self.last_population_timings = timings
 
+    def _new_shards(self, n: int) -> list[dict]:
+        """Empty shards for a population of n rows, recorded in the manifest; returns each
+        shard's record: folder, its slice of rows [start, end), rows stored (`done`)."""
+        p = _upsert_process_count(self.config.upsert_processes, n)
+        self._close_shards()
+        shutil.rmtree(self.root / "qdrant", ignore_errors=True)
+        rels = ["qdrant"] if p == 1 else [f"qdrant/{k}" for k in range(p)]
+        for rel in rels:
+            self._qe.EdgeShard.create(str(self.root / rel), self._edge_config()).close()
+        self.manifest["shards"] = rels
+        cuts = np.linspace(0, n, p + 1).astype(int).tolist()
+        return [{"path": rel, "rows": [a, b], "done": a} for rel, a, b in zip(rels, cuts[:-1], cuts[1:])]
+
     def _start_ivf_build(self, emb, arrays, point_ids, timings):
-        """The IVF is built from the caller's arrays on a second thread while the main thread
-        feeds Qdrant: torch and numpy release the GIL, the bindings' conversions hold it."""
+        """The IVF is built from the caller's arrays on a second thread while Qdrant is fed:
+        torch and numpy release the GIL, the bindings' conversions hold it."""
         if self.config.resolved_index() != "ivf":
             return None, []
         errors: list[BaseException] = []
@@ -1375,64 +1510,150 @@ class EdgeStore:
         thread.start()
         return thread, errors
 
-    def _upsert_batches(self, emb, arrays, point_ids, start: int, n: int) -> None:
-        """Points [start, n) in batches. Where the time goes (bench_store.py --methods
-        upsert_costs, CPU per point at 100k): the bindings' conversion of each Point, ~8 us
-        for its 512 floats (a memoryview; a list or an ndarray row costs 20-27 us) and ~15 us
-        for its payload (see _payload_dicts), then ~10 us in the engine, flushes included.
-        Measured and not taken: batches of 16384 (no faster), payload set afterwards with
-        one set_payload per level value (the engine's set_payload costs more than the
-        conversion saved), payload storage in RAM (no faster), upserting from a second
-        thread (the bindings hold the GIL: slower), a writer thread that applies each batch
-        while this one converts the next (`shard.update` holds the GIL for most of its
-        time: 400k points with the IVF beside them took 17.8-18.4 s against 17.7-18.6 s),
-        a GIL switch interval of 20-100 ms instead of 5 (within the run-to-run noise)."""
+    def _feed_shard(self, folder: Path, emb, arrays, point_ids, start: int, end: int, index_in_qdrant: bool,
+                    report) -> None:
+        """Rows [start, end) into the shard in `folder`, in batches, then Qdrant's own index
+        if the config has one. report("upserted", m) after each batch of m points;
+        report("stored", e) once the rows before e survive a kill.
+
+        Where the time goes (bench_store.py --methods upsert_costs, CPU per point at 100k):
+        the bindings' conversion of each Point, ~8 us for its 512 floats (a memoryview; a
+        list or an ndarray row costs 20-27 us) and ~15 us for its payload (see
+        _payload_dicts), then ~10 us in the engine, flushes included, all but ~13% of it
+        holding the GIL: hence one process per shard. Measured and not taken: batches of
+        16384 (no faster), payload set afterwards with one set_payload per level value (the
+        engine's set_payload costs more than the conversion saved), payload storage in RAM
+        (no faster), upserting from a second thread (slower), a writer thread that applies
+        each batch while this one converts the next (400k points with the IVF beside them
+        took 17.8-18.4 s against 17.7-18.6 s), a GIL switch interval of 20-100 ms instead
+        of 5 (within the run-to-run noise)."""
         qe, c = self._qe, self.config
         bs = max(1, int(c.batch_size))
         flush_every = max(bs, int(c.flush_every))
         unflushed = 0
-        with _progress_bar(n, start, c.progress, "store") as bar:
-            for s in range(start, n, bs):
-                e = min(n, s + bs)
+        shard = self._load_shard(folder)
+        try:
+            for s in range(start, end, bs):
+                e = min(end, s + bs)
                 block = np.ascontiguousarray(emb[s:e], dtype=np.float32)  # checked by _validated_inputs
                 pays = _payload_dicts(arrays, s, e)
                 pids = range(s, e) if point_ids is None else point_ids[s:e].tolist()
                 # memoryview: the bindings read the float32 buffer (~7 us a point, against
                 # ~20 us for a Python list of 512 floats).
                 pts = [qe.Point(i, memoryview(v), p) for i, v, p in zip(pids, block, pays)]
-                self.shard.update(qe.UpdateOperation.upsert_points(pts))
+                shard.update(qe.UpdateOperation.upsert_points(pts))
                 unflushed += e - s
-                bar.update(e - s)
+                report("upserted", e - s)
                 # With the WAL every acknowledged batch survives a kill; without it only
                 # flushed ones do, so progress is recorded at flushes.
-                if c.wal or unflushed >= flush_every or e == n:
+                if c.wal or unflushed >= flush_every or e == end:
                     if not c.wal:
-                        self.shard.flush()
-                    self.manifest["population"]["done"] = e
-                    _write_json_atomic(self.manifest_path, self.manifest)
+                        shard.flush()
+                    report("stored", e)
                     unflushed = 0
-                if e // self._reopen_points > s // self._reopen_points and e < n:
+                if (e - start) // self._reopen_points > (s - start) // self._reopen_points and e < end:
                     # Pages the engine wrote stay mapped, and count in RSS, until the shard is
                     # closed (~1.2 KB a point): reopening now and then bounds the peak.
                     if unflushed and not c.wal:
-                        self.shard.flush()
-                    self.shard.close()
-                    self.shard = self._load_shard()
+                        shard.flush()
+                    shard.close()
+                    shard = self._load_shard(folder)
+            shard.flush()
+            if index_in_qdrant:
+                self._index_in_qdrant(shard)
+        finally:
+            shard.close()
 
-    def _index_in_qdrant(self) -> None:
+    def _start_feeders(self, todo: list[int], parts: list[dict], emb, arrays, point_ids, index_in_qdrant: bool):
+        """One forked child process per shard in `todo`, each running _feed_shard on its rows;
+        returns {pipe it reports through: (k, process)}."""
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")  # the inputs are shared copy-on-write, not copied
+        children = {}
+        try:
+            for k in todo:
+                part = parts[k]
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=self._feeder, name=f"lsvdb-store-{k}", daemon=True,
+                                   args=(self.root / part["path"], emb, arrays, point_ids, part["done"],
+                                         part["rows"][1], index_in_qdrant, send, os.getpid()))
+                proc.start()
+                send.close()  # the child's copy is the only writer: its exit reads as EOF here
+                children[recv] = (k, proc)
+        except BaseException:
+            _stop_feeders(children)
+            raise
+        return children
+
+    def _feeder(self, folder: Path, emb, arrays, point_ids, start: int, end: int, index_in_qdrant: bool,
+                conn, parent: int) -> None:
+        """Body of a feeder child: its rows into its shard; progress, then ("finished",
+        stats) or ("error", message) through conn."""
+        _die_with_parent(parent)
+        c0 = time.process_time()
+        try:
+            self._feed_shard(folder, emb, arrays, point_ids, start, end, index_in_qdrant,
+                             lambda kind, v: conn.send((kind, v)))
+        except BaseException as e:  # noqa: BLE001  (reported to the parent, which raises it)
+            import traceback
+
+            conn.send(("error", (f"{type(e).__name__}: {e}", traceback.format_exc())))
+            raise SystemExit(1) from None
+        conn.send(("finished", {"cpu_s": time.process_time() - c0, "peak_rss_gb": _peak_rss_gb(),
+                                "rows": [start, end]}))
+
+    def _wait_for_feeders(self, children: dict, parts: list[dict], report) -> list[dict]:
+        """Relay the children's progress to report(k, kind, value) until all have finished;
+        a child's error or death raises StoreError here (the others are stopped)."""
+        from multiprocessing.connection import wait
+
+        stats = {}
+        try:
+            while children:
+                for conn in wait(list(children)):
+                    k, proc = children[conn]
+                    try:
+                        kind, value = conn.recv()
+                    except EOFError:  # the child has exited
+                        proc.join()
+                        del children[conn]
+                        conn.close()
+                        if k not in stats:
+                            raise StoreError(
+                                f"the process populating {self.root / parts[k]['path']} (pid {proc.pid}) ended with "
+                                f"exit code {proc.exitcode} before it finished (killed, or out of memory?). What "
+                                f"was stored is recorded: call populate() again with the same inputs to resume") from None
+                        continue
+                    if kind == "error":
+                        message, trace = value
+                        err = StoreError(f"populating {self.root / parts[k]['path']} failed in its process (pid "
+                                         f"{proc.pid}): {message}. What was stored is recorded: fix the cause and "
+                                         f"call populate() again with the same inputs to resume")
+                        err.add_note(f"in the child process:\n{trace}")
+                        raise err
+                    if kind == "finished":
+                        stats[k] = value
+                    else:
+                        report(k, kind, value)
+        finally:
+            _stop_feeders(children)
+        return [stats[k] for k in sorted(stats)]
+
+    def _index_in_qdrant(self, shard) -> None:
         """Payload indexes for Qdrant-side filters, then the optimizer (HNSW and/or quantization)."""
         qe = self._qe
         for fname, schema in (("level", qe.PayloadSchemaType.Integer), ("n_obs", qe.PayloadSchemaType.Integer),
                               ("weight_sum", qe.PayloadSchemaType.Float)):
-            self.shard.update(qe.UpdateOperation.create_field_index(fname, schema))
-        self.shard.optimize()
+            shard.update(qe.UpdateOperation.create_field_index(fname, schema))
+        shard.optimize()
 
     def _reset(self) -> None:
-        self.shard.close()
-        shutil.rmtree(self.shard_path, ignore_errors=True)
+        self._close_shards()
+        shutil.rmtree(self.root / "qdrant", ignore_errors=True)
         shutil.rmtree(self.ivf_path, ignore_errors=True)
         self._ivf = None
-        self.shard = self._qe.EdgeShard.create(str(self.shard_path), self._edge_config())
+        self.manifest["shards"] = []
         self.manifest["population"] = None
         _write_json_atomic(self.manifest_path, self.manifest)
 
@@ -1474,26 +1695,29 @@ class EdgeStore:
         emb = np.empty((n, self.dim), np.float32)
         arrays = {"xyz": np.empty((n, 3), np.float32), "rgb": np.empty((n, 3), np.uint8),
                   "weight_sum": np.empty(n, np.float32), "n_obs": np.empty(n, np.int32), "level": np.empty(n, np.int32)}
-        offset = None
         seen = 0
         with _progress_bar(n, 0, self.config.progress, "rebuild ivf from qdrant") as bar:
-            while True:
-                recs, offset = self.shard.scroll(qe.ScrollRequest(offset=offset, limit=4096, with_payload=True,
-                                                                  with_vector=True))
-                if seen + len(recs) > n:
-                    raise StoreError(f"{self.shard_path} holds more points than it counts ({n}): the store is damaged")
-                for i, r in enumerate(recs, start=seen):
-                    point_ids[i] = int(r.id)
-                    v = r.vector[""] if isinstance(r.vector, dict) else r.vector
-                    emb[i] = v
-                    (arrays["xyz"][i], arrays["rgb"][i], arrays["weight_sum"][i], arrays["n_obs"][i],
-                     arrays["level"][i]) = _decoded_payload(r.payload)
-                seen += len(recs)
-                bar.update(len(recs))
-                if offset is None or not recs:
-                    break
+            for shard in self.shards:
+                offset = None
+                while True:
+                    recs, offset = shard.scroll(qe.ScrollRequest(offset=offset, limit=4096, with_payload=True,
+                                                                 with_vector=True))
+                    if seen + len(recs) > n:
+                        raise StoreError(f"the Qdrant shards in {self.root} hold more points than they count ({n}): "
+                                         f"the store is damaged")
+                    for i, r in enumerate(recs, start=seen):
+                        point_ids[i] = int(r.id)
+                        v = r.vector[""] if isinstance(r.vector, dict) else r.vector
+                        emb[i] = v
+                        (arrays["xyz"][i], arrays["rgb"][i], arrays["weight_sum"][i], arrays["n_obs"][i],
+                         arrays["level"][i]) = _decoded_payload(r.payload)
+                    seen += len(recs)
+                    bar.update(len(recs))
+                    if offset is None or not recs:
+                        break
         if seen != n:
-            raise StoreError(f"read {seen} points back from {self.shard_path}, expected {n}: the store is damaged")
+            raise StoreError(f"read {seen} points back from the Qdrant shards in {self.root}, expected {n}: the store "
+                             f"is damaged")
         return emb, arrays, point_ids
 
     # --- queries
@@ -1543,21 +1767,33 @@ class EdgeStore:
         return qe.SearchParams(hnsw_ef=c.hnsw_ef, exact=c.resolved_index() == "exact", quantization=quant)
 
     def _qdrant_search(self, Q, thr, lim, filt, with_payload):
+        """Each shard answers every query; per query, their best `limit` together."""
         qe = self._qe
-        n = self.count()
         f = self._qdrant_filter(filt)
         params = self._search_params()
-        reqs = [qe.QueryRequest(limit=int(l) if l is not None else max(n, 1), query=qe.Query.Nearest(q.tolist()),
-                                score_threshold=None if t is None else float(t), filter=f, params=params,
-                                with_payload=with_payload)
-                for q, t, l in zip(Q, thr, lim)]
-        return [_hits_from_points(r, with_payload) for r in self.shard.query_batch(qe.QueryBatchRequest(reqs))]
+        per_shard = []
+        for shard in self.shards:
+            n = int(shard.count(qe.CountRequest(exact=True)))
+            reqs = [qe.QueryRequest(limit=int(l) if l is not None else max(n, 1), query=qe.Query.Nearest(q.tolist()),
+                                    score_threshold=None if t is None else float(t), filter=f, params=params,
+                                    with_payload=with_payload)
+                    for q, t, l in zip(Q, thr, lim)]
+            per_shard.append(shard.query_batch(qe.QueryBatchRequest(reqs)))
+        out = []
+        for j, l in enumerate(lim):
+            points = [p for answers in per_shard for p in answers[j]]
+            if len(per_shard) > 1:
+                points.sort(key=lambda p: -p.score)
+                points = points[:l] if l is not None else points
+            out.append(_hits_from_points(points, with_payload))
+        return out
 
     def retrieve(self, ids, with_vectors: bool = False) -> dict[str, np.ndarray]:
         """Payload (and vectors) of the given Gaussians, read from Qdrant. Unknown ids raise."""
         ids = np.asarray(ids, np.int64).ravel()
-        recs = self.shard.retrieve([int(i) for i in ids], with_payload=True, with_vector=with_vectors)
-        by_id = {int(r.id): r for r in recs}
+        asked = [int(i) for i in ids]
+        by_id = {int(r.id): r for shard in self.shards
+                 for r in shard.retrieve(asked, with_payload=True, with_vector=with_vectors)}
         missing = [int(i) for i in ids if int(i) not in by_id]
         if missing:
             raise StoreError(f"Gaussian ids not in the store: {missing[:10]}{' ...' if len(missing) > 10 else ''} "
@@ -1591,34 +1827,37 @@ class EdgeStore:
             f = qe.Filter(must=[qe.HasIdCondition(set(chunk))])
             reqs = [qe.QueryRequest(limit=len(chunk), query=qe.Query.Nearest(q.tolist()), filter=f, params=params,
                                     with_payload=False) for q in Q]
-            return self.shard.query_batch(qe.QueryBatchRequest(reqs))
+            per_shard = [shard.query_batch(qe.QueryBatchRequest(reqs)) for shard in self.shards]
+            return [[p for answers in per_shard for p in answers[j]] for j in range(len(Q))]
 
         return _scores_by_id(ids, Q.shape[0], query_chunk)
 
     def count(self) -> int:
-        return int(self.shard.count(self._qe.CountRequest(exact=True)))
+        return sum(int(shard.count(self._qe.CountRequest(exact=True))) for shard in self.shards)
 
     def stored_ids(self) -> np.ndarray:
         """[M] int64, ascending: the Gaussian ids the store holds (read from Qdrant)."""
         qe = self._qe
-        got, offset = [], None
-        while True:
-            recs, offset = self.shard.scroll(qe.ScrollRequest(offset=offset, limit=65536, with_payload=False,
-                                                              with_vector=False))
-            got.append(np.fromiter((int(r.id) for r in recs), np.int64, len(recs)))
-            if offset is None or not recs:
-                return np.sort(np.concatenate(got))
+        got = [np.empty(0, np.int64)]
+        for shard in self.shards:
+            offset = None
+            while True:
+                recs, offset = shard.scroll(qe.ScrollRequest(offset=offset, limit=65536, with_payload=False,
+                                                             with_vector=False))
+                got.append(np.fromiter((int(r.id) for r in recs), np.int64, len(recs)))
+                if offset is None or not recs:
+                    break
+        return np.sort(np.concatenate(got))
 
     def info(self) -> dict:
-        i = self.shard.info()
-        return {"backend": "edge", "path": str(self.root), "points": i.points_count, "segments": i.segments_count,
-                "indexed_vectors": i.indexed_vectors_count, "index": self.config.resolved_index(),
+        infos = [shard.info() for shard in self.shards]
+        return {"backend": "edge", "path": str(self.root), "shards": self.manifest.get("shards"),
+                "points": sum(i.points_count for i in infos), "segments": sum(i.segments_count for i in infos),
+                "indexed_vectors": sum(i.indexed_vectors_count for i in infos), "index": self.config.resolved_index(),
                 "provenance": self.manifest["provenance"], "population": self.manifest.get("population")}
 
     def close(self) -> None:
-        if getattr(self, "shard", None) is not None:
-            self.shard.close()
-            self.shard = None
+        self._close_shards()
         self._ivf = None
         if getattr(self, "_owner", None) is not None:
             self._owner.close()  # releases the lock

@@ -1,8 +1,9 @@
 """The vector store, against exact numpy search, for both backends.
 
 The embedded store (Qdrant Edge + IVF) and the remote one (qdrant-client, here in its local
-mode: no Qdrant server can run on these machines) pass the same behavioural tests; the
-edge store also survives a real kill of the process populating it.
+mode: no Qdrant server can run on these machines) pass the same behavioural tests, the
+embedded one both with one Qdrant shard and with two fed by two processes; the edge store
+also survives a real kill of the process populating it.
 """
 
 from __future__ import annotations
@@ -72,15 +73,18 @@ def exact(X, q, threshold=None, limit=None, mask=None):
     return ids[:limit] if limit is not None else ids, s
 
 
+EDGE_KINDS = {"edge": {}, "edge-2": {"upsert_processes": 2}, "edge-2-exact": {"upsert_processes": 2, "index": "exact"}}
+
+
 def make_config(kind: str, tmp: Path, **kw) -> StoreConfig:
-    if kind == "edge":
-        return StoreConfig(path=tmp / "store", progress=False, batch_size=512, **kw)
+    if kind in EDGE_KINDS:  # edge-2: two shards, fed by two processes; -exact: Qdrant's exact scan answers
+        return StoreConfig(path=tmp / "store", progress=False, batch_size=512, **(EDGE_KINDS[kind] | kw))
     if kind == "remote-memory":
         return StoreConfig(backend="remote", url=":memory:", progress=False, batch_size=1024, **kw)
     return StoreConfig(backend="remote", path=tmp / "qdrant-local", progress=False, batch_size=512, **kw)
 
 
-@pytest.fixture(scope="module", params=["edge", "remote-memory"])
+@pytest.fixture(scope="module", params=["edge", "edge-2", "edge-2-exact", "remote-memory"])
 def populated(request, data, tmp_path_factory):
     X, Q, payload = data
     tmp = tmp_path_factory.mktemp(request.param)
@@ -187,8 +191,9 @@ def test_filters_match_exact_search_on_the_filtered_set(populated, data, filt):
 
 def raw_payloads(kind, store, ids):
     """The payloads as a Qdrant user reads them, straight from the engine or the server."""
-    if kind == "edge":
-        return {int(r.id): r.payload for r in store.shard.retrieve(list(ids), with_payload=True, with_vector=False)}
+    if kind in EDGE_KINDS:
+        return {int(r.id): r.payload for shard in store.shards
+                for r in shard.retrieve(list(ids), with_payload=True, with_vector=False)}
     return {int(r.id): r.payload for r in store.client.retrieve(store.name, list(ids), with_payload=True)}
 
 
@@ -421,10 +426,84 @@ def test_edge_store_folder_layout_and_reopen(tmp_path, data):
     manifest = json.loads((root / "manifest.json").read_text())
     assert manifest["provenance"]["checkpoint_sha256"] == "c0ffee"
     assert manifest["population"] == {**manifest["population"], "n_total": 1000, "done": 1000, "complete": True}
-    assert (root / "qdrant").is_dir() and (root / "ivf" / "meta.json").exists()
+    assert manifest["shards"] == ["qdrant"]  # 1000 points: one shard, fed by this process
+    assert (root / "qdrant" / "segments").is_dir() and (root / "ivf" / "meta.json").exists()
     with open_store(cfg, PROV) as store:
         after = store.search(Q[0], limit=20)[0]
     np.testing.assert_array_equal(before.ids, after.ids)
+    del manifest["shards"], manifest["population"]["shards"]  # as stores made before several shards
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with open_store(cfg, PROV) as store:
+        assert store.count() == 1000 and len(store.retrieve([999])["ids"]) == 1
+        np.testing.assert_array_equal(store.search(Q[0], limit=20)[0].ids, before.ids)
+
+
+def test_a_store_fed_by_two_processes_has_a_shard_each(tmp_path, data):
+    import qdrant_edge as qe
+
+    X, Q, payload = data
+    seen = np.sort(np.random.default_rng(4).choice(N, 2400, replace=False))
+    cfg = make_config("edge", tmp_path, upsert_processes=2)
+    with open_store(cfg, PROV) as store:
+        store.populate(X[seen], ids=seen, **{k: v[seen] for k, v in payload.items()})
+        want = store.search(Q, limit=30)
+        assert store.last_population_timings["upsert_processes"] == 2
+        assert len(store.shards) == 2
+        with pytest.raises(StoreError, match="2 Qdrant shards.*store.shards"):
+            store.shard.count
+        held = [np.sort([int(r.id) for r in s.scroll(qe.ScrollRequest(limit=N))[0]]) for s in store.shards]
+    root = tmp_path / "store"
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["shards"] == ["qdrant/0", "qdrant/1"]
+    assert [(s["rows"], s["done"]) for s in manifest["population"]["shards"]] == [([0, 1200], 1200), ([1200, 2400], 2400)]
+    np.testing.assert_array_equal(held[0], seen[:1200])  # a contiguous slice of the rows each
+    np.testing.assert_array_equal(held[1], seen[1200:])
+    import shutil
+
+    shutil.rmtree(root / "ivf")  # rebuilt from both shards
+    with open_store(make_config("edge", tmp_path), PROV) as store:  # the shards the store has, whatever the config
+        assert store.count() == 2400 and len(store.shards) == 2
+        np.testing.assert_array_equal(store.stored_ids(), seen)
+        for a, b in zip(want, store.search(Q, limit=30)):
+            assert np.isin(a.ids, b.ids).mean() >= 0.9
+        store.populate(X[:500], overwrite=True, **{k: v[:500] for k, v in payload.items()})  # other inputs: made anew
+        assert json.loads((root / "manifest.json").read_text())["shards"] == ["qdrant"]
+        assert store.count() == 500 and not (root / "qdrant" / "0").exists()
+
+
+class FailingShard:
+    """A shard whose third update raises, as a full disk would."""
+
+    def __init__(self, shard):
+        self.shard, self.updates = shard, 0
+
+    def update(self, op):
+        self.updates += 1
+        if self.updates == 3:
+            raise RuntimeError("No space left on device (simulated)")
+        self.shard.update(op)
+
+    def __getattr__(self, name):
+        return getattr(self.shard, name)
+
+
+def test_an_error_in_a_feeding_process_is_raised_with_its_message(tmp_path, data):
+    X, Q, payload = data
+    store = open_store(make_config("edge", tmp_path, upsert_processes=2), PROV)
+    load = store._load_shard
+    store._load_shard = lambda folder: FailingShard(load(folder)) if folder.name == "1" else load(folder)
+    with pytest.raises(StoreError, match=r"qdrant/1 failed in its process \(pid \d+\): RuntimeError: No space left"):
+        store.populate(X, **payload)
+    del store._load_shard
+    pop = json.loads((tmp_path / "store" / "manifest.json").read_text())["population"]
+    # shard 1 failed before its first flush; shard 0 was stopped then, whether or not it had finished
+    assert not pop["complete"] and pop["shards"][1]["done"] == 1500 and pop["shards"][0]["done"] in (0, 1500)
+    with pytest.raises(StoreError, match="interrupted"):
+        store.search(Q[0], limit=3)
+    store.populate(X, **payload)  # resumes shard 1 only
+    assert store.count() == N
+    np.testing.assert_array_equal(store.stored_ids(), np.arange(N))
+    store.close()
 
 
 def test_edge_store_is_refused_while_open_elsewhere(tmp_path):
@@ -541,10 +620,12 @@ def test_damaged_store_folder_is_an_error_not_empty_results(tmp_path, data):
         open_store(StoreConfig(path=stray), PROV)
 
 
+@pytest.mark.parametrize("processes", [1, 2])
 @pytest.mark.parametrize("index", ["exact", "hnsw"])
-def test_qdrant_side_indexes_answer_like_numpy(index, tmp_path):
+def test_qdrant_side_indexes_answer_like_numpy(index, processes, tmp_path):
     X, Q, payload = lifted_like(800)
-    with open_store(make_config("edge", tmp_path, index=index, quantization="int8"), PROV) as store:
+    cfg = make_config("edge", tmp_path, index=index, quantization="int8", upsert_processes=processes)
+    with open_store(cfg, PROV) as store:
         store.populate(X, **payload)
         for q in Q:
             t = float(np.quantile(X @ q, 0.97))
@@ -577,16 +658,17 @@ CHILD = textwrap.dedent("""
     from lang_splat_vdb.store import open_store
     from pathlib import Path
     X, _, payload = lifted_like({n})
-    store = open_store(make_config("edge", Path({tmp!r}), wal={wal}), PROV)
+    store = open_store(make_config("edge", Path({tmp!r}), wal={wal}, upsert_processes={processes}), PROV)
     class SlowShard:  # a slow engine, so that the parent can kill us mid-population
         def __init__(self, shard):
             self.shard = shard
         def update(self, op):
             self.shard.update(op)
-            time.sleep(0.03)
+            time.sleep(0.05)
         def __getattr__(self, name):
             return getattr(self.shard, name)
-    store.shard = SlowShard(store.shard)
+    load = store._load_shard
+    store._load_shard = lambda folder: SlowShard(load(folder))  # also in the feeding processes (forked)
     store.config.batch_size = 100
     store.config.flush_every = 300  # progress is recorded at each flush
     store.populate(X, **payload)
@@ -594,10 +676,27 @@ CHILD = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("wal", [True, False])
-def test_population_resumes_after_a_kill_without_losing_or_duplicating_points(tmp_path, wal):
+def _children_of(pid: int) -> list[int]:
+    kids = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(k) for k in (task / "children").read_text().split()]
+    return kids
+
+
+def _gone(pid: int) -> bool:
+    """Exited (a zombie holds no files or locks)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.parametrize("processes,wal", [(1, True), (1, False), (2, False), (2, True)])
+def test_population_resumes_after_a_kill_without_losing_or_duplicating_points(tmp_path, processes, wal):
+    """A real SIGKILL of the populating process; with two shards, its two feeding
+    processes die with it (none is left writing a shard)."""
     n = 4000
-    code = CHILD.format(tests=str(Path(__file__).parent), n=n, tmp=str(tmp_path), wal=wal)
+    code = CHILD.format(tests=str(Path(__file__).parent), n=n, tmp=str(tmp_path), wal=wal, processes=processes)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     manifest = tmp_path / "store" / "manifest.json"
     deadline = time.time() + 120
@@ -611,25 +710,34 @@ def test_population_resumes_after_a_kill_without_losing_or_duplicating_points(tm
             break
         time.sleep(0.01)
     assert proc.poll() is None, f"child ended before it could be killed: {proc.communicate()}"
+    feeders = _children_of(proc.pid)
+    assert len(feeders) == (processes if processes > 1 else 0)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate()  # reaps it and closes its pipes
+    deadline = time.time() + 10
+    while not all(_gone(k) for k in feeders) and time.time() < deadline:
+        time.sleep(0.05)
+    assert all(_gone(k) for k in feeders), "a feeding process outlived the population it belonged to"
     killed_at = json.loads(manifest.read_text())["population"]
     assert not killed_at["complete"] and 1000 <= killed_at["done"] < n
+    assert len(killed_at["shards"]) == processes
 
     X, Q, payload = lifted_like(n)
-    store = open_store(make_config("edge", tmp_path, wal=wal), PROV)
+    store = open_store(make_config("edge", tmp_path, wal=wal, upsert_processes=processes), PROV)
     assert store.count() >= killed_at["done"]  # nothing acknowledged was lost
     store.populate(X, **payload)
     assert store.count() == n
-    ids, offset = [], None
     import qdrant_edge as qe
 
-    while True:
-        recs, offset = store.shard.scroll(qe.ScrollRequest(offset=offset, limit=1000, with_vector=False))
-        ids += [int(r.id) for r in recs]
-        if offset is None:
-            break
-    assert sorted(ids) == list(range(n))  # every Gaussian once
+    ids = []
+    for shard in store.shards:
+        offset = None
+        while True:
+            recs, offset = shard.scroll(qe.ScrollRequest(offset=offset, limit=1000, with_vector=False))
+            ids += [int(r.id) for r in recs]
+            if offset is None:
+                break
+    assert sorted(ids) == list(range(n))  # every Gaussian once, in one shard
     got = store.retrieve(np.arange(0, n, 7), with_vectors=True)
     np.testing.assert_allclose(got["vectors"], X[::7], atol=1e-3)  # float16 storage
     np.testing.assert_allclose(got["xyz"], payload["xyz"][::7])
