@@ -469,9 +469,18 @@ def bench_text(args) -> dict:
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds a process has used (all its threads), from /proc."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU seconds a process and its live child processes (`serve --workers
+    N`) have used, all their threads, from /proc."""
+    total, parents = 0.0, {pid}
+    for entry in [pid] + [int(p) for p in os.listdir("/proc") if p.isdigit() and int(p) != pid]:
+        try:
+            fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        if entry == pid or int(fields[1]) in parents:
+            parents.add(entry)
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def free_port() -> int:

@@ -351,7 +351,7 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
         )
 
     @app.post("/query", response_model=QueryResponse, responses=errors, dependencies=[Depends(check_key)])
-    def query(req: QueryRequest) -> QueryResponse:
+    def query(req: QueryRequest) -> Response:
         from lang_splat_vdb.store import StoreError
 
         key = (req.text, req.threshold, req.limit, req.mode, req.frame)
@@ -371,7 +371,9 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
             if shared_queries is not None:
                 _write_request(shared_queries, qid, key)
             remember(qid, key, answer)
-        return _response(qid, answer, req.members)
+        # Encoded here by pydantic's own serializer: returned as a Response, the body skips
+        # FastAPI's second validation of the model and its encoding through Python objects.
+        return Response(_response(qid, answer, req.members).model_dump_json(), media_type="application/json")
 
     @app.get("/objects/{query_id}/{index}.ply", responses={200: {"content": {"application/octet-stream": {}}}, **errors},
              dependencies=[Depends(check_key)], response_class=Response)
@@ -445,14 +447,11 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[
     workers: 1 (default) serves from this process, which owns the store; N > 1 starts N
     processes (`worker_app`), each reading the store read-only.
     batch_searches: see `create_app` (None: on unless LSVDB_SERVE_BATCH=0)."""
-    import torch
     import uvicorn
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    # Requests run in parallel threads; each is a few small kernels (text tower, IVF
-    # scoring) that gain nothing from intra-op threads and, on a busy machine, wait on them.
-    torch.set_num_threads(1)
+    _one_thread_kernels()
     if workers > 1:
         import shutil
         import tempfile
@@ -479,13 +478,25 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[
 _WORKER_ENV = "LSVDB_SERVE_WORKER"
 
 
+def _one_thread_kernels() -> None:
+    """torch and numpy's BLAS on one thread each, for the whole process.
+
+    Requests run in parallel threads; each is many small kernels (text tower, IVF scoring,
+    the clustering's 3-d products) that gain nothing from intra-op threads and, on a busy
+    machine, wait on them: with numpy's OpenBLAS on its default two threads a query at 1M
+    Gaussians took 57 ms of CPU for 29 ms of wall time, with one 34 ms for 31 ms."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(1)
+    threadpool_limits(1, user_api="blas")
+
+
 def worker_app() -> FastAPI:
     """The app of one `lsvdb serve --workers N` process (uvicorn imports it by name; the
     settings come from the parent through the environment)."""
-    import torch
-
     cfg = json.loads(os.environ[_WORKER_ENV])
-    torch.set_num_threads(1)
+    _one_thread_kernels()
     scene = Scene.open(cfg["run"], read_only=True)
     scene.warm_up()
     app = create_app(scene, api_key=cfg["api_key"], batch_searches=cfg["batch"], shared_queries=Path(cfg["shared"]))

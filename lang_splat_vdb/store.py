@@ -804,6 +804,34 @@ def _pool():
     return _POOL
 
 
+_GATHER_BUFFERS: dict = {}
+
+
+@contextmanager
+def _gather_buffer(rows: int, dim: int):
+    """A [rows, dim] bfloat16 block to gather residual rows into, lent for the block and
+    then kept for the next caller (one per concurrent caller).
+
+    A new tensor of tens of MB is new memory each time (glibc maps blocks above 32 MB
+    afresh, smaller ones depending on its heap's state), and a page fault here costs
+    2-13 us: a query gathering 27-54 MB of rows spent 20-100 ms on ~7-13k faults, beside
+    5-9 ms of work. A recycled block of ~1 MB faults once, and stays in the L2 cache
+    between the gather and the product."""
+    import queue
+
+    import torch
+
+    free = _GATHER_BUFFERS.setdefault((rows, dim), queue.SimpleQueue())
+    try:
+        buf = free.get_nowait()
+    except queue.Empty:
+        buf = torch.empty(rows, dim, dtype=torch.bfloat16)
+    try:
+        yield buf
+    finally:
+        free.put(buf)
+
+
 def _unit_rows(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float32)
     return a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
@@ -824,6 +852,7 @@ class IvfIndex:
     parallel_rows = 32768  # below this many rows, thread hand-off costs more than it saves
     full_scan_fraction = 0.3  # more candidate rows than this share of all: score every row in order (_scan)
     scan_rows = 16384  # rows per matrix product of _scan
+    gather_rows = 1024  # rows gathered per matrix-vector product of _above (into a recycled block)
 
     def __init__(self, folder: Path):
         import torch
@@ -936,16 +965,12 @@ class IvfIndex:
 
         # Cluster bounds from bfloat16 centroids (output error < 2e-3, hence the slack);
         # exact float32 mean scores only for the clusters that pass.
-        Qb = torch.from_numpy(Q).to(torch.bfloat16).T.contiguous()
-        K = self.centroids_b.shape[0]
-        workers = _pool()._max_workers
-        if K < 8192 or workers < 2:
-            cs_b = (self.centroids_b @ Qb).float().numpy()  # [K, M]
-        else:  # one slice of the centroids per thread (torch releases the GIL)
-            cuts = np.linspace(0, K, workers + 1).astype(int)
-            futs = [_pool().submit(lambda a, b: (self.centroids_b[a:b] @ Qb).float().numpy(), a, b)
-                    for a, b in zip(cuts[:-1], cuts[1:])]
-            cs_b = np.concatenate([f.result() for f in futs])
+        # One query goes in twice: a one-column product takes a slower kernel than two
+        # columns on this CPU (2.3-2.6 against 1.6 ms for 31k centroids, one thread, where
+        # splitting it over two threads took 2.8 ms and both cores).
+        m = Q.shape[0]
+        Qb = torch.from_numpy(Q if m > 1 else np.repeat(Q, 2, axis=0)).to(torch.bfloat16).T.contiguous()
+        cs_b = (self.centroids_b @ Qb).float().numpy()[:, :m]  # [K, M]
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
         # Threshold queries whose candidates cover much of the index are scored by one scan
         # of every row for all of them: a pass costs about the same for 1 or 8 queries.
@@ -1057,8 +1082,9 @@ class IvfIndex:
         in_run = np.zeros(len(self.sizes), bool)
         in_run[cl] = True
         # Prefixes close together on disk merge into one run (the rows between are scored
-        # and dropped: cheaper than another call); the runs' rows are then gathered into
-        # one block per worker thread and scored with one matvec each.
+        # and dropped: cheaper than another call); the runs' rows are then gathered
+        # `gather_rows` at a time into a recycled block and scored with a matvec each (on
+        # the worker threads when there are many).
         brk = np.flatnonzero(s[1:] - e[:-1] > self.merge_gap)
         run_s = np.concatenate([s[:1], s[brk + 1]])
         run_e = np.concatenate([e[brk], e[-1:]])
@@ -1071,12 +1097,17 @@ class IvfIndex:
         def score(r):
             if len(r) == 0:
                 return r, np.empty(0, np.float32), np.empty(0, np.float32)
-            if r[-1] - r[0] + 1 == len(r):  # one contiguous run: no gather
-                block = self.residuals[int(r[0]):int(r[-1]) + 1]
-            else:
-                block = self.residuals.index_select(0, torch.from_numpy(r))
+            rs_b = torch.empty(len(r), dtype=torch.bfloat16)
+            with _gather_buffer(self.gather_rows, self.residuals.shape[1]) as buf:
+                for a in range(0, len(r), self.gather_rows):
+                    c = r[a:a + self.gather_rows]
+                    if c[-1] - c[0] + 1 == len(c):  # one contiguous run: no gather
+                        block = self.residuals[int(c[0]):int(c[-1]) + 1]
+                    else:
+                        block = torch.index_select(self.residuals, 0, torch.from_numpy(c), out=buf[:len(c)])
+                    torch.mv(block, q_b, out=rs_b[a:a + len(c)])
             rc = self.row_cluster[r]
-            rs = torch.mv(block, q_b).float().numpy()
+            rs = rs_b.float().numpy()
             sc = rs + row_cs[rc]
             err = _residual_score_err(rs, self.norms[r])
             keep = (sc >= t - err) & in_run[rc]  # gap rows (not of a candidate cluster) never count

@@ -282,6 +282,35 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch):
             np.testing.assert_array_equal(np.sort(gathered[j].ids), np.sort(scanned[j].ids))
 
 
+def test_gathered_rows_score_the_same_in_any_block_size_and_in_a_shared_call(ivf_world, monkeypatch):
+    """The IVF gathers a query's candidate rows a block at a time, and a call with several
+    queries scores them one query per worker thread: neither changes an answer. Blocks of
+    7 rows and one block for everything give the same Gaussians with the same scores, and
+    three queries searched together get what each gets alone."""
+    from lang_splat_vdb.store import IvfIndex
+
+    kind, store, emb, X, concept = ivf_world
+    Q = np.stack([concept["mug"], concept["chair"], concept["table"]])
+    S = store_cosines(store, len(X), Q)
+    narrow = [float(np.quantile(S[:, j], 0.9)) for j in range(len(Q))]  # ~300 matches each
+    monkeypatch.setattr(IvfIndex, "full_scan_fraction", np.inf)  # always gather
+    answers = {}
+    for rows in (7, len(X)):
+        monkeypatch.setattr(IvfIndex, "gather_rows", rows)
+        answers[rows] = ([store.search(Q[j], threshold=t)[0] for j, t in enumerate(narrow)],
+                         store.search(Q, threshold=narrow))
+    for j, t in enumerate(narrow):
+        small, whole = answers[7][0][j], answers[len(X)][0][j]
+        assert len(small) > 200
+        np.testing.assert_array_equal(small.ids, whole.ids)
+        np.testing.assert_array_equal(small.scores, whole.scores)
+        for together in (answers[7][1][j], answers[len(X)][1][j]):
+            np.testing.assert_array_equal(np.sort(together.ids), np.sort(small.ids))
+        if kind == "bound":  # and they are the matches
+            border = set(np.flatnonzero(np.abs(S[:, j] - t) < 1e-5).tolist())
+            assert set(small.ids.tolist()) ^ set(np.flatnonzero(S[:, j] >= t).tolist()) <= border
+
+
 def test_relevancy_refuses_no_negatives(world):
     store, emb, X, concept = world
     with pytest.raises(ValueError, match="negative"):
