@@ -1274,7 +1274,6 @@ class EdgeStore:
     has persisted more points.
     """
 
-
     def __init__(self, config: StoreConfig, provenance: Provenance):
         import qdrant_edge as qe
 
@@ -1412,10 +1411,25 @@ class EdgeStore:
         while self.shards:
             self.shards.pop().close()
 
+    def _shard_count(self, shard) -> int:
+        return int(shard.count(self._qe.CountRequest(exact=True)))
+
+    def _scrolled(self, with_payload: bool, with_vector: bool, limit: int):
+        """Every point of every shard, in batches of up to `limit` records."""
+        qe = self._qe
+        for shard in self.shards:
+            offset = None
+            while True:
+                recs, offset = shard.scroll(qe.ScrollRequest(offset=offset, limit=limit, with_payload=with_payload,
+                                                             with_vector=with_vector))
+                yield recs
+                if offset is None or not recs:
+                    break
+
     def _check_count(self) -> None:
         for rel, part, shard in zip(self.manifest["shards"], _population_parts(self.manifest), self.shards):
             done = part["done"] - part["rows"][0]
-            have = int(shard.count(self._qe.CountRequest(exact=True)))
+            have = self._shard_count(shard)
             if have < done:
                 raise StoreError(f"the Qdrant shard in {self.root / rel} holds {have} points but the manifest says "
                                  f"{done} were stored there: the store is damaged; delete {self.root} and populate "
@@ -1720,7 +1734,6 @@ class EdgeStore:
 
     def _read_all(self):
         """Every point's vector, payload and id, read back from Qdrant (the source of truth)."""
-        qe = self._qe
         n = self.count()
         point_ids = np.empty(n, np.int64)
         emb = np.empty((n, self.dim), np.float32)
@@ -1728,24 +1741,18 @@ class EdgeStore:
                   "weight_sum": np.empty(n, np.float32), "n_obs": np.empty(n, np.int32), "level": np.empty(n, np.int32)}
         seen = 0
         with _progress_bar(n, 0, self.config.progress, "rebuild ivf from qdrant") as bar:
-            for shard in self.shards:
-                offset = None
-                while True:
-                    recs, offset = shard.scroll(qe.ScrollRequest(offset=offset, limit=4096, with_payload=True,
-                                                                 with_vector=True))
-                    if seen + len(recs) > n:
-                        raise StoreError(f"the Qdrant shards in {self.root} hold more points than they count ({n}): "
-                                         f"the store is damaged")
-                    for i, r in enumerate(recs, start=seen):
-                        point_ids[i] = int(r.id)
-                        v = r.vector[""] if isinstance(r.vector, dict) else r.vector
-                        emb[i] = v
-                        (arrays["xyz"][i], arrays["rgb"][i], arrays["weight_sum"][i], arrays["n_obs"][i],
-                         arrays["level"][i]) = _decoded_payload(r.payload)
-                    seen += len(recs)
-                    bar.update(len(recs))
-                    if offset is None or not recs:
-                        break
+            for recs in self._scrolled(with_payload=True, with_vector=True, limit=4096):
+                if seen + len(recs) > n:
+                    raise StoreError(f"the Qdrant shards in {self.root} hold more points than they count ({n}): "
+                                     f"the store is damaged")
+                for i, r in enumerate(recs, start=seen):
+                    point_ids[i] = int(r.id)
+                    v = r.vector[""] if isinstance(r.vector, dict) else r.vector
+                    emb[i] = v
+                    (arrays["xyz"][i], arrays["rgb"][i], arrays["weight_sum"][i], arrays["n_obs"][i],
+                     arrays["level"][i]) = _decoded_payload(r.payload)
+                seen += len(recs)
+                bar.update(len(recs))
         if seen != n:
             raise StoreError(f"read {seen} points back from the Qdrant shards in {self.root}, expected {n}: the store "
                              f"is damaged")
@@ -1804,7 +1811,7 @@ class EdgeStore:
         params = self._search_params()
         per_shard = []
         for shard in self.shards:
-            n = int(shard.count(qe.CountRequest(exact=True)))
+            n = self._shard_count(shard)
             reqs = [qe.QueryRequest(limit=int(l) if l is not None else max(n, 1), query=qe.Query.Nearest(q.tolist()),
                                     score_threshold=None if t is None else float(t), filter=f, params=params,
                                     with_payload=with_payload)
@@ -1864,21 +1871,13 @@ class EdgeStore:
         return _scores_by_id(ids, Q.shape[0], query_chunk)
 
     def count(self) -> int:
-        return sum(int(shard.count(self._qe.CountRequest(exact=True))) for shard in self.shards)
+        return sum(self._shard_count(shard) for shard in self.shards)
 
     def stored_ids(self) -> np.ndarray:
         """[M] int64, ascending: the Gaussian ids the store holds (read from Qdrant)."""
-        qe = self._qe
-        got = [np.empty(0, np.int64)]
-        for shard in self.shards:
-            offset = None
-            while True:
-                recs, offset = shard.scroll(qe.ScrollRequest(offset=offset, limit=65536, with_payload=False,
-                                                             with_vector=False))
-                got.append(np.fromiter((int(r.id) for r in recs), np.int64, len(recs)))
-                if offset is None or not recs:
-                    break
-        return np.sort(np.concatenate(got))
+        got = [np.fromiter((int(r.id) for r in recs), np.int64, len(recs))
+               for recs in self._scrolled(with_payload=False, with_vector=False, limit=65536)]
+        return np.sort(np.concatenate([np.empty(0, np.int64), *got]))
 
     def info(self) -> dict:
         infos = [shard.info() for shard in self.shards]
