@@ -335,7 +335,8 @@ class SAMMaskGenerator:
         else:  # a decoder of another layout (e.g. a test's stand-in) runs its own forward
             self.decoder = copy.deepcopy(sam.mask_decoder).to(torch.bfloat16) if config.mask_decoder_bf16 else sam.mask_decoder
             self.decoder_dtype = next(self.decoder.parameters(), torch.empty(0)).dtype
-        self._dense_pe = None
+        # The positional encoding of the image tokens: the same for every prompt and crop.
+        self._dense_pe = sam.prompt_encoder.get_dense_pe().to(self.decoder_dtype)
         self.points_per_batch = config.points_per_batch or (256 if self.device.type == "cuda" else 32)
         self.point_grids = build_all_layer_point_grids(
             config.points_per_side, config.crop_n_layers, config.crop_n_points_downscale_factor
@@ -377,10 +378,7 @@ class SAMMaskGenerator:
         """Point prompts [B, 1, 2] (input frame) -> SAM's 3 answers a point: low-res logits
         [B, 3, 256, 256] and predicted IoU [B, 3], float32 (SamPredictor.predict_torch without
         its upsampling to the crop, which only the survivors need)."""
-        prompts = self.predictor.model.prompt_encoder
-        if self._dense_pe is None:  # the same for every prompt and crop
-            self._dense_pe = prompts.get_dense_pe().to(self.decoder_dtype)
-        sparse, dense = prompts(points=(coords, labels), boxes=None, masks=None)
+        sparse, dense = self.predictor.model.prompt_encoder(points=(coords, labels), boxes=None, masks=None)
         if self._points_decoder:
             # No mask input: the dense prompt is the no-mask embedding, one for every point.
             lowres, iou = self.decoder(self.predictor.features, self._dense_pe, sparse, dense[:1])

@@ -202,7 +202,7 @@ class PointPromptDecoder:
         conv1, conv2 = up[0], up[3]
         # [in, out, i, j] -> a linear map per pixel to the 2x2 output pixels, [(i, j, out), in]
         self.up1 = (conv1.weight.detach().permute(2, 3, 1, 0).flatten(0, 2).to(dt), conv1.bias.detach().repeat(4).to(dt))
-        self.up_norm = (up[1].weight.detach().to(dt), up[1].bias.detach().to(dt), up[1].eps)
+        self.up_norm = norm(up[1])
         self.up2 = (conv2.weight.detach().permute(2, 3, 1, 0).flatten(0, 2).to(dt), conv2.bias.detach().repeat(4).to(dt))
         self.up_acts = (up[2], up[4])
         # Multimask output: mask tokens 1.. (token 0 is the single-mask answer).
