@@ -7,7 +7,8 @@ below is Trainer.train's, without its viewer, writers and checkpoints), on the s
 dataset, then render every eval image and score it with the same PSNR code. Two things are
 the same for both so that splatfacto can run offline: its LPIPS metric is built lazily (it
 downloads AlexNet when the model is built) and never used, and its seed points are read with
-plyfile (open3d is not importable on slim images). Order is A, B, A (splatfacto twice), so
+plyfile (open3d is not importable on slim images). Both train over white, the synthetic
+views' background. Order is A, B, A (splatfacto twice), so
 drift between runs shows as the difference of the two splatfacto timings.
 
     python bench/bench_method_vs_splatfacto.py                      # CUDA: ~500k Gaussians
@@ -56,6 +57,10 @@ def trainer_config(method: str, data: Path, out: Path, steps: int, seed: int):
         config.pipeline.model.embed_at_end = False  # the callback is timed apart (lift, store benches)
         config.pipeline.model.embed_every = 0
     config.pipeline.datamanager.data = data
+    # The synthetic views are rendered over white and have no alpha: with splatfacto's default
+    # random background nothing in the scene can explain the sky, and eval (whose background is
+    # then a fixed dark grey) scored the views that show it at ~8 dB for both methods alike.
+    config.pipeline.model.background_color = "white"
     config.output_dir = out
     config.timestamp = method
     config.max_num_iterations = steps
