@@ -336,23 +336,20 @@ def oracle_semantics(data):
     return factory
 
 
-@pytest.fixture(scope="module")
-def trained_run(scene, tmp_path_factory):
-    """A tiny `ns-train langsplat-vdb` run through nerfstudio's own CLI parsing and Trainer,
-    embedding at the end with the ground-truth masks as its 2D semantics."""
+def ns_train(data, outputs, steps, extra=()):
+    """`ns-train langsplat-vdb` through nerfstudio's own CLI parsing and Trainer, embedding at
+    the end with the ground-truth masks as its 2D semantics; returns the run folder."""
     import gc
 
     import tyro
     from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
     from nerfstudio.scripts.train import main
 
-    root = tmp_path_factory.mktemp("ns_train")
-    data = write_scene(scene, root / "scene")
     args = [
-        "langsplat-vdb", "--data", str(data), "--output-dir", str(root / "outputs"),
-        "--experiment-name", "ci", "--timestamp", "run", "--max-num-iterations", "30",
+        "langsplat-vdb", "--data", str(data), "--output-dir", str(outputs),
+        "--experiment-name", "ci", "--timestamp", "run", "--max-num-iterations", str(steps),
         "--vis", "tensorboard", "--steps-per-eval-image", "10",
-        "--pipeline.datamanager.cache-images", "cpu",
+        "--pipeline.datamanager.cache-images", "cpu", *extra,
         "nerfstudio-data", "--eval-mode", "interval", "--eval-interval", "4",
         "pipeline.model.semantics.masks:felzenszwalb",
     ]  # fmt: skip
@@ -362,7 +359,15 @@ def trained_run(scene, tmp_path_factory):
     with without_open3d(), mock.patch.object(ns_method, "cached_semantics2d", oracle_semantics(data)):
         main(config)
     gc.collect()  # the trainer's model holds the store open (one owner per store)
-    return data, root / "outputs" / "ci" / "langsplat-vdb" / "run"
+    return outputs / "ci" / "langsplat-vdb" / "run"
+
+
+@pytest.fixture(scope="module")
+def trained_run(scene, tmp_path_factory):
+    """A tiny `ns-train langsplat-vdb` run (30 steps, 1000 seed points)."""
+    root = tmp_path_factory.mktemp("ns_train")
+    data = write_scene(scene, root / "scene")
+    return data, ns_train(data, root / "outputs", 30)
 
 
 @pytest.mark.slow
@@ -398,12 +403,12 @@ def test_ns_train_tiny_run_and_load_it_back(trained_run):
     np.testing.assert_allclose(rec.transform.transform, np.asarray(saved_t["transform"]), atol=1e-12)
 
 
-@pytest.mark.slow
-def test_ns_train_ends_with_a_store_that_finds_the_objects(trained_run, scene):
+def assert_store_finds_objects(data, run, scene):
+    """The run's store holds the Gaussians some mask saw, with their capture-frame positions,
+    and a query for object k's embedding returns Gaussians at object k (at least 3 objects)."""
     from lang_splat_vdb.reconstruct import load_run
     from lang_splat_vdb.store import Provenance, StoreConfig, StoreFilter, open_store
 
-    data, run = trained_run
     rec = load_run(run, with_cameras=False)
     manifest = json.loads((run / "store" / "manifest.json").read_text())
     # Built from exactly the Gaussians of the checkpoint saved after it.
@@ -434,6 +439,28 @@ def test_ns_train_ends_with_a_store_that_finds_the_objects(trained_run, scene):
         assert found >= 3
     finally:
         store.close()
+    return manifest
+
+
+@pytest.mark.slow
+def test_ns_train_ends_with_a_store_that_finds_the_objects(trained_run, scene):
+    assert_store_finds_objects(*trained_run, scene)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_ns_train_on_cuda_forks_store_feeders_and_finds_the_objects(tmp_path):
+    """On CUDA, with enough Gaussians that the embedding callback populates the store with
+    forked feeding processes (one shard each) while CUDA and the viewer's threads live in the
+    parent: the run ends, and its store answers as the CPU run's does."""
+    from lang_splat_vdb.gaussians import write_point_cloud_ply
+
+    scene = make_scene("ci", n_gaussians=150_000, width=320, height=240, n_views=16)
+    data = write_scene(scene, tmp_path / "scene", device="cuda")
+    write_point_cloud_ply(data / "sparse_pc.ply", scene.gaussians.means, scene.gaussians.rgb)  # seed from every mean
+    run = ns_train(data, tmp_path / "outputs", 200, extra=("--pipeline.model.store.upsert-processes", "2"))
+    manifest = assert_store_finds_objects(data, run, scene)
+    assert len(manifest["shards"]) == 2, manifest.get("shards")
 
 
 def test_semantics2d_wiring(scene, tmp_path):
