@@ -85,18 +85,27 @@ def synthetic_masks(m: int, h: int, w: int, device: torch.device, seed: int) -> 
 
 
 SWEEP = {  # name -> (SAMMasksConfig overrides, TF32)
-    "stock": ({"image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, False),
-    "tf32": ({"image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, True),
-    "encoder_bf16": ({"image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": False}, False),
-    "encoder+decoder_bf16": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": False}, False),
-    "encoder_bf16+low_res": ({"image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": True}, False),
-    "all": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, False),
-    "all+tf32": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, True),
-    "all+tf32+batch1024": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+    # segment-anything's image encoder (under bfloat16 autocast where image_encoder_bf16)
+    "stock": ({"image_encoder": "stock", "image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, False),
+    "tf32": ({"image_encoder": "stock", "image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, True),
+    "encoder_bf16": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": False}, False),
+    "encoder+decoder_bf16": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": False}, False),
+    "encoder_bf16+low_res": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": False, "filter_on_low_res": True}, False),
+    "all": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, False),
+    "all+tf32": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, True),
+    "all+tf32+batch1024": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
                             "points_per_batch": 1024}, True),
     # Not LangSplat's settings: the 4 second-layer crops get a 16x16 point grid instead of 32x32.
-    "all+tf32+crop_points/2": ({"image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+    "all+tf32+crop_points/2": ({"image_encoder": "stock", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
                                 "crop_n_points_downscale_factor": 2}, True),
+    # lang_splat_vdb.sam_encoder's SDPAImageEncoder (bfloat16 weights cast once where image_encoder_bf16); the last
+    # row is the one profiled.
+    "sdpa+tf32": ({"image_encoder": "sdpa", "image_encoder_bf16": False, "mask_decoder_bf16": False, "filter_on_low_res": False}, True),
+    "sdpa_all+tf32+batch1024": ({"image_encoder": "sdpa", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+                                 "points_per_batch": 1024}, True),
+    "sdpa_all+tf32+encoder_batch5": ({"image_encoder": "sdpa", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True,
+                                      "encoder_batch": 5}, True),
+    "sdpa_all+tf32": ({"image_encoder": "sdpa", "image_encoder_bf16": True, "mask_decoder_bf16": True, "filter_on_low_res": True}, True),
 }
 
 
@@ -146,7 +155,8 @@ def main() -> None:
     ap.add_argument("--points-per-batch", type=int, default=None, help="default: 256 on GPU, 32 on CPU")
     ap.add_argument("--crop-n-layers", type=int, default=1)
     ap.add_argument("--levels", default="default", help="comma-separated, e.g. whole,part,subpart")
-    ap.add_argument("--sam-bf16", action="store_true", help="SAM image encoder under bfloat16 autocast")
+    ap.add_argument("--image-encoder", default="sdpa", choices=["sdpa", "stock"], help="SAM image encoder: lang_splat_vdb.sam_encoder or segment-anything's")
+    ap.add_argument("--sam-bf16", action="store_true", help="SAM image encoder in bfloat16 (sdpa: weights cast once; stock: autocast)")
     ap.add_argument("--decoder-bf16", action="store_true", help="SAM mask decoder on a bfloat16 copy of its weights")
     ap.add_argument("--low-res-filters", action="store_true", help="SAM filters and NMS boxes on the 256x256 logits")
     ap.add_argument("--tf32", action="store_true", help="allow TF32 matmuls and convolutions (float32 layers)")
@@ -176,7 +186,7 @@ def main() -> None:
     sam_cfg = SAMMasksConfig(
         model_type=args.sam_type, random_init=True, points_per_side=args.points_per_side,
         points_per_batch=args.points_per_batch, crop_n_layers=args.crop_n_layers,
-        levels=tuple(args.levels.split(",")), image_encoder_bf16=args.sam_bf16, device=args.device,
+        levels=tuple(args.levels.split(",")), image_encoder=args.image_encoder, image_encoder_bf16=args.sam_bf16, device=args.device,
         mask_decoder_bf16=args.decoder_bf16, filter_on_low_res=args.low_res_filters,
         **({"pred_iou_thresh": 0.0, "stability_score_thresh": 0.0} if args.keep_all_candidates else {}),
     )
@@ -211,7 +221,7 @@ def main() -> None:
         print(f"sam image {len(sam_times)}/{args.n_images}: {sam_times[-1]:.3f} s, {len(masks)} masks", flush=True)
     sam_peak = peak_gib(device)
 
-    # --- SAM image encoder alone (one pass per crop), to split the SAM time
+    # --- SAM image encoder alone (the crops as the generator encodes them), to split the SAM time
     from segment_anything.utils.amg import generate_crop_boxes
 
     crop_boxes, _ = generate_crop_boxes((h, w), args.crop_n_layers, sam_cfg.crop_overlap_ratio)
@@ -219,8 +229,12 @@ def main() -> None:
     for img in images[args.warmup : args.warmup + min(3, args.n_images)]:
         sync(device)
         t = time.perf_counter()
-        for x0, y0, x1, y1 in crop_boxes:
-            gen._set_image(np.ascontiguousarray(img[y0:y1, x0:x1]))
+        crops = [np.ascontiguousarray(img[y0:y1, x0:x1]) for x0, y0, x1, y1 in crop_boxes]
+        if gen.encoder is not None:
+            gen._encode_crops(crops)
+        else:
+            for crop in crops:
+                gen._set_image(crop)
         sync(device)
         enc_times.append(time.perf_counter() - t)
         gen.predictor.reset_image()

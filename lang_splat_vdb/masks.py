@@ -263,8 +263,17 @@ class SAMMasksConfig:
     min_mask_region_area: int = 100
     """Holes and islands smaller than this (pixels) are removed from each mask."""
     device: str = "auto"
+    image_encoder: Literal["sdpa", "stock"] = "sdpa"
+    """SAM's image encoder: 'sdpa' = lang_splat_vdb.sam_encoder (segment-anything's ImageEncoderViT maths with fused
+    attention and weights read once; an encoder of another layout, e.g. MobileSAM's, runs its own forward), 'stock' =
+    segment-anything's forward. In float32 both give the same embeddings to ~1e-6."""
     image_encoder_bf16: bool = False
-    """Run SAM's image encoder under bfloat16 autocast on CUDA (faster; masks may differ slightly)."""
+    """Image encoder in bfloat16 (faster on GPUs; masks may differ slightly). With image_encoder='sdpa': bfloat16 weights
+    cast once, residual stream and norms in float32, on any device; with 'stock': bfloat16 autocast, on CUDA only."""
+    encoder_batch: int = 1
+    """Crops encoded in one call by image_encoder='sdpa' (every crop is resized to SAM's 1024 px input); 5 takes
+    LangSplat's image and its 4 crops together. Memory ~ 0.6 GB a crop (vit_h, bfloat16). 1 until a GPU shows that
+    batching pays (vit_h's 4096 tokens a crop may already fill one)."""
     mask_decoder_bf16: bool = False
     """Run SAM's mask decoder on a bfloat16 copy of its weights (cast once, no autocast; the prompt
     encoder stays float32), logits and IoU back in float32. Faster on GPUs; masks may differ slightly."""
@@ -297,6 +306,7 @@ class SAMMasksConfig:
             "crop_overlap_ratio": self.crop_overlap_ratio,
             "crop_n_points_downscale_factor": self.crop_n_points_downscale_factor,
             "min_mask_region_area": self.min_mask_region_area,
+            "image_encoder": self.image_encoder,
             "image_encoder_bf16": self.image_encoder_bf16,
             "mask_decoder_bf16": self.mask_decoder_bf16,
             "filter_on_low_res": self.filter_on_low_res,
@@ -321,11 +331,22 @@ class SAMMaskGenerator:
 
         self.config = config
         self.levels = _check_levels(config.levels)
+        for name in ("points_per_batch", "encoder_batch"):
+            value = getattr(config, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"SAMMasksConfig.{name}={value!r}: give a whole number of 1 or more.")
         self.device = resolve_device(config.device)
         self._injected = None if model is None else type(model).__name__
         sam = model if model is not None else load_sam(config.model_type, config.checkpoint, config.random_init)
         sam.to(self.device).eval()
         self.predictor = SamPredictor(sam)
+        # SAM's image encoder with fused attention (sam_encoder.py); in bfloat16 on its own copy of the weights, so a
+        # model shared with other generators keeps its float32 ones. Another layout runs its own forward.
+        from lang_splat_vdb import sam_encoder
+
+        self.encoder = None
+        if config.image_encoder == "sdpa" and sam_encoder.layout_problem(sam.image_encoder) is None:
+            self.encoder = sam_encoder.SDPAImageEncoder(sam.image_encoder, torch.bfloat16 if config.image_encoder_bf16 else None)
         # SAM's decoder specialised to many points on one image (sam_decoder.py), reading its own
         # copy of the weights: a model shared with other generators keeps its float32 ones.
         self._points_decoder = layout_problem(sam.mask_decoder) is None
@@ -355,9 +376,10 @@ class SAMMaskGenerator:
         image = _check_image(image)
         h, w = image.shape[:2]
         crop_boxes, layer_idxs = generate_crop_boxes((h, w), self.config.crop_n_layers, self.config.crop_overlap_ratio)
+        encoded = self._encode_crops([np.ascontiguousarray(image[y0:y1, x0:x1]) for x0, y0, x1, y1 in crop_boxes])
         crops: List[dict] = []
         for crop_id, (box, layer) in enumerate(zip(crop_boxes, layer_idxs)):
-            crops.append(self._crop_candidates(image, box, layer, crop_id))
+            crops.append(self._crop_candidates(image, box, layer, crop_id, encoded[crop_id]))
         cand = {k: torch.cat([c[k] for c in crops]) for k in crops[0] if k not in ("input_size", "crop_size", "box")}
         if len(crop_boxes) > 1 and cand["boxes"].shape[0]:
             cand = self._nms_across_crops(cand, crop_boxes)
@@ -366,10 +388,35 @@ class SAMMaskGenerator:
             segs, cand = self._remove_small_regions(segs, cand)
         return assemble_masks(segs, cand["iou"].float(), cand["members"], self.levels)
 
-    def _set_image(self, crop: np.ndarray) -> None:
-        use_bf16 = self.config.image_encoder_bf16 and self.device.type == "cuda"
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-            self.predictor.set_image(crop)
+    def _encode_crops(self, crops: List[np.ndarray]) -> List[Optional[tuple]]:
+        """Per crop [h, w, 3] uint8 RGB its (image embedding [1, C, h', w'], input size), encoded
+        encoder_batch crops a call; None per crop when the stock encoder runs (in _set_image)."""
+        from lang_splat_vdb.sam_encoder import sam_input
+
+        if self.encoder is None:
+            return [None] * len(crops)
+        batch = self.config.encoder_batch
+        out = []
+        for start in range(0, len(crops), batch):
+            images, sizes = sam_input(crops[start : start + batch], self.predictor)
+            features = self.encoder(images)
+            out += [(features[i : i + 1], size) for i, size in enumerate(sizes)]
+        return out
+
+    def _set_image(self, crop: np.ndarray, encoded: Optional[tuple] = None) -> None:
+        """SamPredictor's state for one crop [h, w, 3] uint8 RGB (features, input_size,
+        original_size), as SamPredictor.set_image leaves it; encoded = the crop's entry of
+        _encode_crops, if it was encoded already."""
+        if self.encoder is None:
+            use_bf16 = self.config.image_encoder_bf16 and self.device.type == "cuda"
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+                self.predictor.set_image(crop)
+        else:
+            features, input_size = encoded or self._encode_crops([crop])[0]
+            self.predictor.reset_image()
+            self.predictor.features = features
+            self.predictor.original_size, self.predictor.input_size = crop.shape[:2], input_size
+            self.predictor.is_image_set = True
         # The mask decoder takes its own dtype (float32 unless mask_decoder_bf16); its logits come
         # back in float32 either way (the post-processing thresholds them at 0).
         self.predictor.features = self.predictor.features.to(self.decoder_dtype)
@@ -390,8 +437,9 @@ class SAMMaskGenerator:
             )
         return lowres.float(), iou.float()
 
-    def _crop_candidates(self, image: np.ndarray, box: List[int], layer: int, crop_id: int) -> dict:
-        """Masks of one crop that pass the filters and the per-crop NMS, as low-res logits."""
+    def _crop_candidates(self, image: np.ndarray, box: List[int], layer: int, crop_id: int, encoded: Optional[tuple] = None) -> dict:
+        """Masks of one crop that pass the filters and the per-crop NMS, as low-res logits
+        (encoded: the crop's entry of _encode_crops, if it was encoded already)."""
         from segment_anything.utils.amg import (
             batched_mask_to_box,
             calculate_stability_score,
@@ -404,7 +452,7 @@ class SAMMaskGenerator:
         x0, y0, x1, y1 = box
         crop = np.ascontiguousarray(image[y0:y1, x0:x1])
         ch, cw = crop.shape[:2]
-        self._set_image(crop)
+        self._set_image(crop, encoded)
         thr = self.predictor.model.mask_threshold
         points = self.point_grids[layer] * np.array([[cw, ch]])
         parts: Dict[str, List[torch.Tensor]] = {k: [] for k in ("boxes", "iou", "answer", "lowres")}

@@ -18,4 +18,7 @@ if ls .devsite/prebuilt/gsplat_cuda.so.part-* >/dev/null 2>&1; then
   cp bench/device/sitecustomize.py /tmp/site/sitecustomize.py
 fi
 [ -d .devsite/gsplat ] && export PYTHONPATH="$PWD/.devsite:$PYTHONPATH"
+# The project is on PYTHONPATH, not installed, so its `nerfstudio.method_configs` entry point
+# (pyproject.toml) is missing: register the method as nerfstudio's registry also allows.
+export NERFSTUDIO_METHOD_CONFIGS="langsplat-vdb=lang_splat_vdb.nerfstudio_method:langsplat_vdb_method"
 true
