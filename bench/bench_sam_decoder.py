@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lang_splat_vdb.sam_decoder import PointPromptDecoder  # noqa: E402
+from timing import relative_error, stats, sync  # noqa: E402
 
 PROMPTS_PER_IMAGE = 5 * 32 * 32  # LangSplat: the image and 4 crops, 32x32 points each
 
@@ -61,21 +62,6 @@ def inputs(prompts, b: int, device: torch.device, seed: int = 1):
     with torch.no_grad():
         sparse, dense = prompts(points=(coords, labels), boxes=None, masks=None)
         return image, prompts.get_dense_pe(), sparse, dense
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def stats(times) -> dict:
-    t = np.asarray(times)
-    return {"median_s": round(float(np.median(t)), 5), "p10_s": round(float(np.percentile(t, 10)), 5),
-            "p90_s": round(float(np.percentile(t, 90)), 5), "runs": len(t)}
-
-
-def relative_error(got, want) -> float:
-    return float((got.float() - want.float()).abs().max() / want.float().abs().max())
 
 
 def run_case(decoder, prompts, b: int, dtype: torch.dtype, repeats: int, device: torch.device) -> dict:

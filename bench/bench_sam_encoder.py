@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lang_splat_vdb.sam_encoder import SDPAImageEncoder  # noqa: E402
+from timing import relative_error, stats, sync  # noqa: E402
 
 MODELS = {  # segment-anything's build_sam: width, depth, heads, global blocks
     "vit_h": (1280, 32, 16, (7, 15, 23, 31)),
@@ -72,21 +73,6 @@ def sam_encoder(model: str, depth: int, size: int, device: torch.device, seed: i
             if "rel_pos" in name or "pos_embed" in name:
                 p.normal_(0, 0.2)
     return encoder.to(device).eval()
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def stats(times) -> dict:
-    t = np.asarray(times)
-    return {"median_s": round(float(np.median(t)), 5), "p10_s": round(float(np.percentile(t, 10)), 5),
-            "p90_s": round(float(np.percentile(t, 90)), 5), "runs": len(t)}
-
-
-def relative_error(got, want) -> float:
-    return float((got.float() - want.float()).abs().max() / want.float().abs().max())
 
 
 def fused_attention_check(ours: SDPAImageEncoder, x: torch.Tensor) -> str:

@@ -33,11 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from lang_splat_vdb.encode import OpenCLIPEncoderConfig  # noqa: E402
 from lang_splat_vdb.masks import SAMMaskGenerator, SAMMasksConfig, assemble_masks  # noqa: E402
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+from timing import sync  # noqa: E402
 
 
 def reset_peak(device: torch.device) -> None:
