@@ -12,7 +12,7 @@ views' background. Order is A, B, A (splatfacto twice), so
 drift between runs shows as the difference of the two splatfacto timings.
 
     python bench/bench_method_vs_splatfacto.py                      # CUDA: ~500k Gaussians
-    python bench/bench_method_vs_splatfacto.py --quick --methods langsplat-vdb   # CPU smoke
+    python bench/bench_method_vs_splatfacto.py --quick          # CPU smoke (langsplat-vdb alone)
 
 Writes JSON (default bench/results/method_vs_splatfacto.json).
 """
@@ -146,10 +146,14 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=60)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=42)
-    ap.add_argument("--methods", default="splatfacto,langsplat-vdb,splatfacto")
+    ap.add_argument("--methods", default=None,
+                    help="comma-separated; default splatfacto,langsplat-vdb,splatfacto on CUDA, langsplat-vdb on a CPU "
+                         "(splatfacto's gsplat has no CPU rasteriser)")
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: the 'ci' scene, 30 steps")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "method_vs_splatfacto.json")
     args = ap.parse_args()
+    if args.methods is None:
+        args.methods = "splatfacto,langsplat-vdb,splatfacto" if torch.cuda.is_available() else "langsplat-vdb"
     if args.quick:
         args.n_gaussians, args.width, args.height, args.views, args.steps = 5_000, 64, 48, 10, 30
     from lang_splat_vdb.gaussians import write_point_cloud_ply
