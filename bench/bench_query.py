@@ -12,7 +12,11 @@
 2. Over HTTP: `lsvdb serve RUN` in its own process on 127.0.0.1, then 1 client and then
    8 concurrent clients, each sending its next request when the last one is answered, for
    a bounded time; p50, p99 and failed requests. Every request has its own threshold (a
-   few 1e-7 apart), so the service's memory of answers never answers one.
+   few 1e-7 apart), so the service's memory of answers never answers one. The clients are
+   a bare asyncio HTTP/1.1 keep-alive loop in this process (their CPU per request is
+   recorded beside the service's: they share its cores). Each setting of the service
+   (--batch: shared searches; --localize-processes: clustering in worker processes) gets
+   its own service process, in turn.
 
 Data: bench/bench_store.py's synthetic lifted embeddings (512-d mixtures of mask vectors,
 its text-like queries), with positions from bench/bench_viewer_latency.py's object layout
@@ -489,11 +493,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_service(run: Path, port: int, extra: list[str], batch: bool):
+def start_service(run: Path, port: int, extra: list[str], batch: bool, localize_processes: bool):
+    """`lsvdb serve RUN` with shared searches on or off and clustering in worker processes
+    (one per core, the default) or in the request threads."""
     import httpx
 
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
                LSVDB_SERVE_BATCH="1" if batch else "0")
+    env.pop("LSVDB_SERVE_LOCALIZE_PROCESSES", None)
+    if not localize_processes:
+        env["LSVDB_SERVE_LOCALIZE_PROCESSES"] = "0"
     proc = subprocess.Popen([sys.executable, "-m", "lang_splat_vdb.cli", "serve", str(run), "--port", str(port),
                              "--log-level", "warning", *extra], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)
@@ -511,39 +520,64 @@ def start_service(run: Path, port: int, extra: list[str], batch: bool):
         time.sleep(0.5)
 
 
-async def _load(url: str, clients: int, seconds: float, thresholds, counter: list) -> dict:
-    """`clients` closed-loop clients for `seconds`: latencies of answered requests, failures."""
-    import httpx
+async def _post(reader, writer, head: bytes, body: bytes) -> tuple[int, bytes]:
+    """One POST on a kept-alive HTTP/1.1 connection: (status, body). The service always
+    answers with a Content-Length (uvicorn, whole bodies), which is all this reads."""
+    writer.write(head + str(len(body)).encode() + b"\r\n\r\n" + body)
+    lines = (await reader.readuntil(b"\r\n\r\n")).split(b"\r\n")
+    status = int(lines[0].split(b" ", 2)[1])
+    length = next((int(v) for k, _, v in (ln.partition(b":") for ln in lines[1:]) if k.strip().lower() == b"content-length"),
+                  None)
+    if length is None:
+        raise ConnectionError(f"answer without a Content-Length: {lines[:6]}")
+    return status, await reader.readexactly(length)
 
+
+async def _load(url: str, clients: int, seconds: float, thresholds, counter: list) -> dict:
+    """`clients` closed-loop clients for `seconds`, one kept-alive connection each:
+    latencies of answered requests, failures.
+
+    A bare asyncio HTTP/1.1 client (request line, headers, Content-Length body), not httpx:
+    the clients run on the same 2 cores as the service, and httpx's ~1.5-1.9 ms of CPU a
+    request was CPU taken from the service."""
+    host, port = url.split("//", 1)[1].rsplit(":", 1)
+    head = f"POST /query HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\nContent-Length: ".encode()
     lat, server, failures, errors = [], [], 0, []
     stop = time.perf_counter() + seconds
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as http:
-        async def client(c: int):
-            nonlocal failures
-            while time.perf_counter() < stop:
-                k = counter[0]
-                counter[0] += 1
-                i = k % len(thresholds)
-                # A threshold of its own per request (1e-7 apart): never answered from memory.
-                body = {"text": PHRASE.format(i), "threshold": float(thresholds[i]) - 1e-7 * (k // len(thresholds))}
-                t = time.perf_counter()
-                try:
-                    r = await http.post("/query", json=body)
-                    ms = 1e3 * (time.perf_counter() - t)
-                    if r.status_code == 200:
-                        lat.append(ms)
-                        server.append(r.json()["timings_ms"])
-                    else:
-                        failures += 1
-                        errors.append(f"{r.status_code}: {r.text[:200]}")
-                except httpx.HTTPError as e:
-                    failures += 1
-                    errors.append(repr(e)[:200])
 
-        t0 = time.perf_counter()
-        await asyncio.gather(*(client(c) for c in range(clients)))
-        wall = time.perf_counter() - t0
+    async def client(c: int):
+        nonlocal failures
+        reader = writer = None
+        while time.perf_counter() < stop:
+            k = counter[0]
+            counter[0] += 1
+            i = k % len(thresholds)
+            # A threshold of its own per request (1e-7 apart): never answered from memory.
+            body = json.dumps({"text": PHRASE.format(i), "threshold": float(thresholds[i]) - 1e-7 * (k // len(thresholds))})
+            t = time.perf_counter()
+            try:
+                if writer is None:
+                    reader, writer = await asyncio.open_connection(host, int(port))
+                status, answer = await asyncio.wait_for(_post(reader, writer, head, body.encode()), 60)
+                ms = 1e3 * (time.perf_counter() - t)
+                if status == 200:
+                    lat.append(ms)
+                    server.append(json.loads(answer)["timings_ms"])
+                else:
+                    failures += 1
+                    errors.append(f"{status}: {answer[:200].decode(errors='replace')}")
+            except (OSError, asyncio.IncompleteReadError, asyncio.TimeoutError, ValueError) as e:
+                failures += 1
+                errors.append(repr(e)[:200])
+                if writer is not None:
+                    writer.close()
+                reader = writer = None
+        if writer is not None:
+            writer.close()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client(c) for c in range(clients)))
+    wall = time.perf_counter() - t0
     return {"clients": clients, "seconds": wall, "requests": len(lat) + failures, "failed": failures,
             "errors": errors[:5], "throughput_rps": len(lat) / wall, "p50_ms": pct(lat, 50), "p90_ms": pct(lat, 90),
             "p99_ms": pct(lat, 99), "max_ms": max(lat) if lat else float("nan"),
@@ -554,10 +588,16 @@ async def _load(url: str, clients: int, seconds: float, thresholds, counter: lis
             "ms": [round(v, 2) for v in lat]}
 
 
+def _setting_name(setting) -> str:
+    batch, procs = setting
+    return f"shared searches {'on' if batch else 'off'}, clustering in {'processes' if procs else 'threads'}"
+
+
 def bench_http(n: int, run: Path, args) -> list[dict]:
-    """Services with and without shared searches (LSVDB_SERVE_BATCH), started in turn
-    --http-repeats times (the machine's load drifts: alternating spreads it over both),
-    each through the client phases; latencies pooled per setting and client count."""
+    """Services in each setting (shared searches on / off, clustering in worker processes
+    or in the request threads), started in turn --http-repeats times (the machine's load
+    drifts: alternating spreads it over all), each through the client phases; latencies
+    pooled per setting and client count."""
     import bench_store
     import httpx
 
@@ -569,11 +609,12 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
     starts: dict[bool, list] = {}
     counter = [0]
     for rep in range(args.http_repeats):
-        for batch in args.batch:
+        for setting in args.settings:
+            batch, procs = setting
             port = free_port()
             t0 = time.perf_counter()
-            proc = start_service(run, port, args.serve_args.split() if args.serve_args else [], batch)
-            starts.setdefault(batch, []).append(time.perf_counter() - t0)
+            proc = start_service(run, port, args.serve_args.split() if args.serve_args else [], batch, procs)
+            starts.setdefault(setting, []).append(time.perf_counter() - t0)
             try:
                 url = f"http://127.0.0.1:{port}"
                 asyncio.run(_load(url, 1, 2.0, thresholds, counter))  # warm-up
@@ -595,13 +636,16 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
                     calls = after["search_calls"] - before["search_calls"]
                     ph["store_calls_per_search"] = (after["store_search_calls"] - before["store_search_calls"]) / calls \
                         if calls and batch else 1.0
+                    ph["share_clustered_in_processes"] = (after.get("clusterings_in_processes", 0)
+                                                          - before.get("clusterings_in_processes", 0)) / done
                     ph["repeat"] = rep
-                    pooled.setdefault((batch, clients), []).append(ph)
-                    print(f"  HTTP n={n:,}, shared searches {'on' if batch else 'off'}, {clients} client(s), "
+                    pooled.setdefault((setting, clients), []).append(ph)
+                    print(f"  HTTP n={n:,}, {_setting_name(setting)}, {clients} client(s), "
                           f"{ph['seconds']:.0f} s: {ph['requests']} requests, {ph['failed']} failed, p50 "
                           f"{ph['p50_ms']:.1f} ms, p99 {ph['p99_ms']:.1f} ms, {ph['throughput_rps']:.1f} req/s (server: "
                           f"search {ph['server_search_p50_ms']:.1f}, localize {ph['server_localize_p50_ms']:.1f}; store "
-                          f"calls per search {ph['store_calls_per_search']:.2f}); CPU per request: service "
+                          f"calls per search {ph['store_calls_per_search']:.2f}, clustered in processes "
+                          f"{ph['share_clustered_in_processes']:.2f}); CPU per request: service "
                           f"{ph['server_cpu_ms_per_request']:.1f} ms, clients {ph['client_cpu_ms_per_request']:.1f} ms "
                           f"({ph['server_cores_busy']:.2f} + {ph['client_cores_busy']:.2f} cores busy); load {load0[0]:.1f}",
                           flush=True)
@@ -613,11 +657,13 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
                     proc.kill()
                     proc.wait()
     out = []
-    for batch in args.batch:
-        res = {"n": n, "batch_searches": batch, "service_start_s": starts[batch], "serve_args": args.serve_args,
+    for setting in args.settings:
+        batch, procs = setting
+        res = {"n": n, "batch_searches": batch, "localize_processes": procs, "service_start_s": starts[setting],
+               "serve_args": args.serve_args,
                "repeats": args.http_repeats, "phases": []}
         for clients in args.clients:
-            runs = pooled[(batch, clients)]
+            runs = pooled[(setting, clients)]
             ms = [v for r in runs for v in r["ms"]]
             secs = sum(r["seconds"] for r in runs)
             res["phases"].append({
@@ -638,7 +684,7 @@ def bench_http(n: int, run: Path, args) -> list[dict]:
                 p["p50_over_single_p50"] = p["p50_ms"] / one["p50_ms"]
         out.append(res)
         for p in res["phases"]:
-            print(f"  pooled n={n:,}, shared searches {'on' if batch else 'off'}, {p['clients']} client(s): "
+            print(f"  pooled n={n:,}, {_setting_name(setting)}, {p['clients']} client(s): "
                   f"{p['requests']} requests, {p['failed']} failed, p50 {p['p50_ms']:.1f}, p99 {p['p99_ms']:.1f} ms, "
                   f"{p['throughput_rps']:.1f} req/s" + (f", p99 / p50(1 client) {p['p99_over_single_p50']:.1f}"
                                                        if "p99_over_single_p50" in p else ""), flush=True)
@@ -675,7 +721,7 @@ def plot(result: dict, path: Path) -> Path:
         for p in h["phases"]:
             ms = np.sort(p["ms"])
             ax2.plot(ms, np.linspace(0, 1, len(ms)), color=f"C{2 + k}", ls="-" if p["clients"] == 1 else "--", lw=1,
-                     label=f"n={h['n']:,}, shared searches {'on' if h.get('batch_searches') else 'off'}, "
+                     label=f"n={h['n']:,}, {_setting_name((h.get('batch_searches'), h.get('localize_processes', False)))}, "
                            f"{p['clients']} client(s): p50 {p['p50_ms']:.0f}, p99 {p['p99_ms']:.0f} ms")
     ax2.set(xscale="log", xlabel="ms per POST /query", ylabel="fraction of requests",
             title="lsvdb serve under load (closed-loop clients)")
@@ -707,6 +753,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--http-repeats", type=int, default=2, help="services started per setting, in turn")
     ap.add_argument("--serve-args", default="", help="extra `lsvdb serve` flags")
     ap.add_argument("--batch", default="on,off", help="shared searches in the service (LSVDB_SERVE_BATCH): on, off or both")
+    ap.add_argument("--localize-processes", default="on,off",
+                    help="the service's clustering in worker processes (LSVDB_SERVE_LOCALIZE_PROCESSES: one per core) or "
+                         "in the request threads: on, off or both (with --batch: every combination)")
     ap.add_argument("--skip", default="", help="parts to skip: text, crossover, relevancy, in_process, http")
     ap.add_argument("--relevancy-queries", type=int, default=8)
     ap.add_argument("--relevancy-rounds", type=int, default=2)
@@ -740,6 +789,8 @@ def main(argv=None) -> dict:
     http_sizes = sizes if args.http_sizes is None else [int(s) for s in args.http_sizes.split(",") if s]
     args.clients = [int(c) for c in args.clients.split(",") if c]
     args.batch = [{"on": True, "off": False}[b.strip()] for b in args.batch.split(",") if b.strip()]
+    args.settings = [(b, {"on": True, "off": False}[p.strip()]) for b in args.batch
+                     for p in args.localize_processes.split(",") if p.strip()]
     skip = set(filter(None, args.skip.split(",")))
     result = {
         "command": " ".join([os.path.relpath(sys.executable, ROOT), *sys.argv]) if argv is None else str(argv),

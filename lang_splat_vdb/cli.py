@@ -351,6 +351,9 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1,
                         help="processes serving the run on one port, each reading the store (default 1: Python "
                              "keeps one process to about one core)")
+    parser.add_argument("--localize-processes", type=int, default=None,
+                        help="processes that cluster matches into objects while the service is busy (default: "
+                             "$LSVDB_SERVE_LOCALIZE_PROCESSES, else one per core; 0: always in the request threads)")
 
 
 def main_serve(args: argparse.Namespace) -> int:
@@ -365,7 +368,8 @@ def main_serve(args: argparse.Namespace) -> int:
               f"scene and download its Gaussians (--api-key)", file=sys.stderr)
     print(f"serving {args.run} on http://{args.host}:{args.port} (schema: /docs)", file=sys.stderr)
     serve(args.run, host=args.host, port=args.port, api_key=key, log_level=args.log_level,
-          batch_searches=False if args.no_batch else None, workers=args.workers)
+          batch_searches=False if args.no_batch else None, workers=args.workers,
+          localize_processes=args.localize_processes)
     return 0
 
 

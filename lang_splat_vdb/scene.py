@@ -228,6 +228,10 @@ class Scene:
             subset; None (every run today): point id = Gaussian id.
         model_to_capture: 4x4; capture_to_training: 4x4 or None (no training frame known).
 
+    `localizer` is the function that clusters a phrase's matches into objects, called as
+    `lang_splat_vdb.localize.localize` is (that function by default; the HTTP service swaps in
+    `service.LocalizeProcesses`, the same function in worker processes).
+
     Use as a context manager, or call close(), to release the store.
     """
 
@@ -252,6 +256,7 @@ class Scene:
         self.n_embedded = int(info.get("n_embedded") or (len(embedded_ids) if embedded_ids is not None else gaussians.n))
         self.default_cosine_threshold = (info.get("query") or {}).get("cosine_threshold")
         self.read_only = isinstance(store, ReadOnlyIvfStore)
+        self.localizer = localize
 
     # --- opening
 
@@ -442,7 +447,7 @@ class Scene:
             if len(gids) == 0:
                 continue
             xyz = self.to_frame(self.xyz[gids], frame)
-            for lo in localize(xyz, m.scores, gids, self.opacity[gids], **localize_options):
+            for lo in self.localizer(xyz, m.scores, gids, self.opacity[gids], **localize_options):
                 objects.append(Object(**{f.name: getattr(lo, f.name) for f in dataclasses.fields(LocalizedObject)},
                                       label=m.label, query=text, frame=frame))
         sort_by = localize_options.get("sort_by", "total")

@@ -17,9 +17,12 @@ an identical request is answered from that memory (the scene does not change whi
 Concurrent requests share their store searches (`CoalescedSearch`): while one search runs,
 the searches that arrive queue, and the next one answers all of them in one call of the
 store (one pass over the IVF's cluster means for all of them), so a busy service does less
-work per request; an idle one answers at once, with no waiting window. Everything else
-(text embedding, clustering, the JSON) runs in each request's own thread.
-LSVDB_SERVE_BATCH=0 turns the sharing off (the bench's comparison).
+work per request; an idle one answers at once, with no waiting window. Text embedding and
+the JSON run in each request's own thread; the clustering into objects runs in worker
+processes while another request is clustering (`LocalizeProcesses`, one per core by
+default), because one Python process runs one thread of Python at a time and clustering is
+mostly short NumPy / SciPy calls that hold it. LSVDB_SERVE_BATCH=0 turns the sharing off, LSVDB_SERVE_LOCALIZE_PROCESSES=0 the
+worker processes (the bench's comparisons).
 
 `lsvdb serve --workers N` runs N processes on one port (uvicorn's workers), each with the
 scene loaded and the store opened read-only (its IVF files, shared through the page cache):
@@ -123,6 +126,8 @@ class Health(BaseModel):
     queries_kept: int
     search_calls: int = Field(0, description="store searches the requests asked for")
     store_search_calls: int = Field(0, description="calls made to the store for them (fewer: shared by concurrent requests)")
+    clusterings_in_processes: int = Field(0, description="requests clustered in the worker processes (busy moments; "
+                                                         "the others in their own thread)")
 
 
 class ErrorOut(BaseModel):
@@ -262,28 +267,109 @@ class CoalescedSearch:
         self.store.close()
 
 
+# ----------------------------------------------------------------------------- clustering in processes
+
+
+def _localize_process_init() -> None:
+    """Set-up of a clustering process: one BLAS / OpenMP thread (see `_one_thread_kernels`)
+    and SciPy's modules imported before the first request needs them."""
+    import scipy.sparse.csgraph  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+class LocalizeProcesses:
+    """`lang_splat_vdb.localize.localize` in worker processes when the service is busy: a
+    `Scene.localizer` that lets concurrent requests keep every core working.
+
+    A Python process runs one thread of Python at a time (the GIL), and clustering is mostly
+    short NumPy / SciPy calls (a k-d tree, a sort, a sparse graph, small products) that
+    hold it between them. With it in the request threads, 8 concurrent clients kept 1.3-1.4
+    of this machine's 2 cores busy. A request that finds no other clustering running
+    clusters in its own thread (a lone client pays no hop: the hop, pickling ~0.5 MB of
+    matches to a process and the objects back, added ~3 ms to its latency); while one
+    runs, the others pickle their matches (xyz [M, 3], scores, ids, weights) to an idle
+    process and wait, without the GIL, for the objects. The same function on the same
+    arrays either way, so the same objects.
+
+    Args:
+        processes: how many (spawned, not forked: a fork would copy the service's threads
+            and memory maps in whatever state they are in).
+    """
+
+    def __init__(self, processes: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+            raise ValueError(f"localize processes must be a whole number >= 1, got {processes!r}")
+        self.processes = processes
+        self.sent = 0
+        """clusterings done in the worker processes (the others ran in a request's thread)"""
+        self._lock = threading.Lock()
+        self._here = False  # a request thread is clustering in this process
+        self._pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_localize_process_init)
+        # The pool starts a process per task while none is idle: as many tasks at once start
+        # them all now, not during the first busy moment.
+        for f in [self._pool.submit(os.getpid) for _ in range(processes)]:
+            f.result()
+
+    def __call__(self, xyz, scores, ids, weights=None, **options):
+        from concurrent.futures.process import BrokenProcessPool
+
+        from lang_splat_vdb.localize import localize
+
+        with self._lock:
+            here, self._here = not self._here, True
+            self.sent += not here
+        if here:
+            try:
+                return localize(xyz, scores, ids, weights, **options)
+            finally:
+                with self._lock:
+                    self._here = False
+        try:
+            return self._pool.submit(localize, xyz, scores, ids, weights, **options).result()
+        except BrokenProcessPool:  # a process was killed (e.g. out of memory): cluster here, not fail every request
+            return localize(xyz, scores, ids, weights, **options)
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
+
+
 def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 256,
-               batch_searches: Optional[bool] = None, shared_queries: Optional[Path] = None) -> FastAPI:
+               batch_searches: Optional[bool] = None, shared_queries: Optional[Path] = None,
+               localize_processes: int = 0) -> FastAPI:
     """The FastAPI app serving one loaded scene (see the module docstring).
 
     batch_searches: answer concurrent requests' store searches together (`CoalescedSearch`);
     None: on unless the environment sets LSVDB_SERVE_BATCH=0. The caller's `scene` is not
-    changed: the app queries a shallow copy of it whose store is wrapped.
+    changed: the app queries a shallow copy of it whose store (and localizer) are wrapped.
     shared_queries: a folder where each query id's request is written (several worker
     processes: any of them can then serve the id's objects).
+    localize_processes: cluster the matches in this many worker processes
+    (`LocalizeProcesses`; stopped with the app); 0: in the request's thread.
     """
     if batch_searches is None:
         batch_searches = os.environ.get("LSVDB_SERVE_BATCH", "1").strip().lower() not in ("0", "false", "no", "off")
     store_name = type(scene.store).__name__
+    scene = copy.copy(scene)
     if batch_searches:
-        scene = copy.copy(scene)
         scene.store = CoalescedSearch(scene.store)
+    localizer = None
+    if localize_processes > 0:
+        localizer = scene.localizer = LocalizeProcesses(localize_processes)
     app = FastAPI(
         title="lang-splat-vdb",
         description=f"Open-vocabulary queries on the Gaussian scene of {scene.run_dir}. Coordinates in the capture frame "
                     f"(the dataset's transforms.json frame) unless frame='training'.",
         version="1",
     )
+    if localizer is not None:
+        app.router.on_shutdown.append(localizer.close)
     answers: OrderedDict[str, tuple[tuple, Answer]] = OrderedDict()  # query id -> (request, answer)
     by_request: dict[tuple, str] = {}
     lock = threading.Lock()
@@ -348,6 +434,7 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
             queries_kept=len(answers),
             search_calls=getattr(scene.store, "calls", 0),
             store_search_calls=getattr(scene.store, "batches", 0),
+            clusterings_in_processes=0 if localizer is None else localizer.sent,
         )
 
     @app.post("/query", response_model=QueryResponse, responses=errors, dependencies=[Depends(check_key)])
@@ -441,16 +528,29 @@ class _Error(Exception):
 
 
 def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[str] = None,
-          log_level: str = "info", batch_searches: Optional[bool] = None, workers: int = 1) -> None:
+          log_level: str = "info", batch_searches: Optional[bool] = None, workers: int = 1,
+          localize_processes: Optional[int] = None) -> None:
     """Load the run and serve it until interrupted.
 
     workers: 1 (default) serves from this process, which owns the store; N > 1 starts N
     processes (`worker_app`), each reading the store read-only.
-    batch_searches: see `create_app` (None: on unless LSVDB_SERVE_BATCH=0)."""
+    batch_searches: see `create_app` (None: on unless LSVDB_SERVE_BATCH=0).
+    localize_processes: processes clustering the matches for a single-process service
+    (`LocalizeProcesses`); None: $LSVDB_SERVE_LOCALIZE_PROCESSES, else one per core; 0: in
+    the request threads. Several workers cluster in their own threads."""
     import uvicorn
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if localize_processes is None:
+        setting = os.environ.get("LSVDB_SERVE_LOCALIZE_PROCESSES", "").strip()
+        try:
+            localize_processes = int(setting) if setting else (os.cpu_count() or 1)
+        except ValueError:
+            raise ValueError(f"LSVDB_SERVE_LOCALIZE_PROCESSES={setting!r}: give a whole number (0: cluster in the "
+                             "request threads)") from None
+    if localize_processes < 0:
+        raise ValueError(f"localize processes must be 0 (in the request threads) or more, got {localize_processes}")
     _one_thread_kernels()
     if workers > 1:
         import shutil
@@ -469,7 +569,7 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[
     scene = Scene.open(run_dir)
     try:
         scene.warm_up()
-        app = create_app(scene, api_key=api_key, batch_searches=batch_searches)
+        app = create_app(scene, api_key=api_key, batch_searches=batch_searches, localize_processes=localize_processes)
         uvicorn.run(app, host=host, port=port, log_level=log_level, workers=1)
     finally:
         scene.close()

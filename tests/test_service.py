@@ -242,6 +242,66 @@ def test_concurrent_requests_share_store_searches_and_get_their_own_answers(run)
     assert isinstance(CoalescedSearch(real).store, type(real))
 
 
+def test_clustering_in_worker_processes_gives_each_concurrent_request_its_own_objects(run):
+    """As `lsvdb serve` runs it (shared searches, clustering in worker processes), eight
+    requests at once get exactly the objects that each gets alone from the plain path."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def objects(body):  # everything but the query id in the download URL
+        return [{k: v for k, v in o.items() if k != "ply_url"} for o in body["objects"]]
+
+    bodies = [{"text": t, "threshold": thr, "members": True} for t in ("cat", "moon", "cells", "astronaut")
+              for thr in (0.5, 0.7)]
+    with Scene.open(run[1]) as scene:
+        plain = TestClient(create_app(scene, batch_searches=False))
+        alone = [plain.post("/query", json=b).json() for b in bodies]
+        with TestClient(create_app(scene, localize_processes=2)) as c:
+            with ThreadPoolExecutor(len(bodies)) as pool:
+                got = [f.result().json() for f in [pool.submit(c.post, "/query", json=b) for b in bodies]]
+    assert any(a["objects"] for a in alone)
+    for a, g in zip(alone, got):
+        assert g["n_matches"] == a["n_matches"] and objects(g) == objects(a)
+
+
+def test_localize_processes_cluster_like_localize_itself_alone_and_at_once():
+    """A lone call clusters in its own thread; calls that come while one runs go to the
+    worker processes; every call gets what localize itself gives."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lang_splat_vdb.localize import localize
+    from lang_splat_vdb.service import LocalizeProcesses
+
+    rng = np.random.default_rng(0)
+    xyz = np.concatenate([rng.normal(c, 0.05, size=(8000, 3)) for c in ((0, 0, 0), (1, 0, 0), (0, 2, 0))])
+    scores, ids, weights = rng.uniform(0.3, 0.9, len(xyz)), np.arange(len(xyz)) * 3, rng.uniform(0.1, 1, len(xyz))
+    want = localize(xyz, scores, ids, weights)
+    pool = LocalizeProcesses(2)
+    try:
+        alone = pool(xyz, scores, ids, weights)
+        assert pool.sent == 0
+        start = threading.Barrier(4)
+
+        def call(_):
+            start.wait()
+            return pool(xyz, scores, ids, weights)
+
+        with ThreadPoolExecutor(4) as threads:
+            together = list(threads.map(call, range(4)))
+        assert pool.sent >= 1
+    finally:
+        pool.close()
+    assert len(want) == 3
+    for got in [alone, *together]:
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g.member_ids, w.member_ids)
+            np.testing.assert_array_equal(g.centroid, w.centroid)
+            np.testing.assert_array_equal(g.obb_half_extents, w.obb_half_extents)
+            np.testing.assert_array_equal(g.aabb_min, w.aabb_min)
+    with pytest.raises(ValueError, match="whole number >= 1"):
+        LocalizeProcesses(0)
+
+
 def test_a_bad_search_in_a_shared_batch_fails_only_its_own_request(run):
     from lang_splat_vdb.service import CoalescedSearch
     from lang_splat_vdb.store import StoreError
