@@ -270,13 +270,17 @@ class CoalescedSearch:
 # ----------------------------------------------------------------------------- clustering in processes
 
 
-def _localize_process_init() -> None:
-    """Set-up of a clustering process: one BLAS / OpenMP thread (see `_one_thread_kernels`)
+def _localize_process_init(service: int) -> None:
+    """Set-up of a clustering process: it dies with the service (pid `service`: a killed
+    service leaves no process behind), one BLAS / OpenMP thread (see `_one_thread_kernels`),
     and SciPy's modules imported before the first request needs them."""
     import scipy.sparse.csgraph  # noqa: F401
     import scipy.spatial  # noqa: F401
     from threadpoolctl import threadpool_limits
 
+    from lang_splat_vdb.store import die_with_parent
+
+    die_with_parent(service)
     threadpool_limits(1)
 
 
@@ -311,7 +315,7 @@ class LocalizeProcesses:
         self._lock = threading.Lock()
         self._here = False  # a request thread is clustering in this process
         self._pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_localize_process_init)
+                                         initializer=_localize_process_init, initargs=(os.getpid(),))
         # The pool starts a process per task while none is idle: as many tasks at once start
         # them all now, not during the first busy moment.
         for f in [self._pool.submit(os.getpid) for _ in range(processes)]:

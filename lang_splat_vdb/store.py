@@ -1207,9 +1207,10 @@ def _population_parts(manifest: dict) -> list[dict]:
     return [{"path": rels[0], "rows": [0, int(pop.get("n_total", 0))], "done": int(pop.get("done", 0))}]
 
 
-def _die_with_parent(parent: int) -> None:
-    """Have the kernel kill this child process when its parent dies (Linux's
-    PR_SET_PDEATHSIG), so that no orphan goes on writing a shard or holding its lock."""
+def die_with_parent(parent: int) -> None:
+    """Have the kernel kill this child process when its parent (pid `parent`) dies (Linux's
+    PR_SET_PDEATHSIG), so that no orphan goes on holding memory, writing a shard or holding
+    its lock. Elsewhere: only the check that the parent is still there."""
     import ctypes
     import signal
 
@@ -1635,7 +1636,7 @@ class EdgeStore:
                 conn, parent: int) -> None:
         """Body of a feeder child: its rows into its shard; progress, then ("finished",
         stats) or ("error", message) through conn."""
-        _die_with_parent(parent)
+        die_with_parent(parent)
         c0 = time.process_time()
         try:
             self._feed_shard(folder, emb, arrays, point_ids, start, end, index_in_qdrant,

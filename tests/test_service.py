@@ -331,7 +331,7 @@ def _free_port() -> int:
 
 @contextlib.contextmanager
 def serving(run_dir, *args, env):
-    """`lsvdb serve RUN ARGS` in a child process; yields its URL once /health answers."""
+    """`lsvdb serve RUN ARGS` in a child process; yields (its URL, the process) once /health answers."""
     import httpx
 
     port = _free_port()
@@ -350,7 +350,7 @@ def serving(run_dir, *args, env):
                 out = proc.stdout.read().decode(errors="replace") if proc.poll() is not None else ""
                 pytest.fail(f"lsvdb serve {' '.join(args)} did not come up (exit {proc.poll()}): {out[-2000:]}")
             time.sleep(0.5)
-        yield url
+        yield url, proc
     finally:
         proc.terminate()
         try:
@@ -368,7 +368,7 @@ def test_lsvdb_serve_runs_beside_a_cli_query_of_the_same_run(run, capsys):
 
     from lang_splat_vdb.cli import main
 
-    with serving(run[1], env=dict(os.environ, LSVDB_API_KEY=KEY, OMP_NUM_THREADS="1")) as url:
+    with serving(run[1], env=dict(os.environ, LSVDB_API_KEY=KEY, OMP_NUM_THREADS="1")) as (url, _):
         served = httpx.post(url + "/query", json={"text": "cat"}, headers={"X-API-Key": KEY}, timeout=60).json()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -397,10 +397,26 @@ def test_an_object_url_works_on_any_worker(run, tmp_path):
 def test_lsvdb_serve_with_two_workers_answers_and_serves_objects(run):
     import httpx
 
-    with serving(run[1], "--workers", "2", env=dict(os.environ, OMP_NUM_THREADS="1")) as url:
+    with serving(run[1], "--workers", "2", env=dict(os.environ, OMP_NUM_THREADS="1")) as (url, _):
         assert httpx.get(url + "/health", timeout=10).json()["read_only_store"] is True
         body = httpx.post(url + "/query", json={"text": "cat"}, timeout=60).json()
         assert body["objects"]
         ply_url = url + body["objects"][0]["ply_url"]
         sizes = {len(httpx.get(ply_url, timeout=60).content) for _ in range(6)}  # whichever worker answers
         assert len(sizes) == 1 and sizes.pop() > 100
+
+
+@pytest.mark.slow
+def test_a_killed_service_leaves_no_clustering_process_behind(run):
+    """The clustering processes die with the service, also when it is killed outright
+    (SIGKILL: no shutdown handler runs), so nothing goes on holding memory."""
+    import psutil
+
+    with serving(run[1], "--localize-processes", "2", env=dict(os.environ, OMP_NUM_THREADS="1")) as (url, proc):
+        children = psutil.Process(proc.pid).children(recursive=True)
+        workers = [c for c in children if "spawn_main" in " ".join(c.cmdline())]
+        assert len(workers) == 2, [c.cmdline() for c in children]
+        proc.kill()
+        proc.wait()
+        gone, alive = psutil.wait_procs(children, timeout=20)
+        assert not alive, [c.cmdline() for c in alive]
