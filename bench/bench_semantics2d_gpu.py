@@ -148,7 +148,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=1296)
     ap.add_argument("--sam-type", default="vit_h", choices=["vit_h", "vit_l", "vit_b"])
     ap.add_argument("--points-per-side", type=int, default=32)
-    ap.add_argument("--points-per-batch", type=int, default=None, help="default: 256 on GPU, 32 on CPU")
+    ap.add_argument("--points-per-batch", type=int, default=None, help="default: masks.default_points_per_batch (1024 on a GPU of 70 GiB or more, 256 on smaller, 32 on CPU)")
     ap.add_argument("--crop-n-layers", type=int, default=1)
     ap.add_argument("--levels", default="default", help="comma-separated, e.g. whole,part,subpart")
     ap.add_argument("--image-encoder", default="sdpa", choices=["sdpa", "stock"], help="SAM image encoder: lang_splat_vdb.sam_encoder or segment-anything's")

@@ -237,6 +237,21 @@ def load_sam(model_type: str, checkpoint: Optional[Path], random_init: bool = Fa
     return sam
 
 
+def default_points_per_batch(device: torch.device) -> int:
+    """SAM point prompts decoded together when SAMMasksConfig.points_per_batch is None.
+
+    On an H100 (80 GB), LangSplat's settings with the bfloat16 settings and TF32: 1024 took
+    0.71 s an image against 0.78 s at 256, at 18.9 against 7.6 GiB peak; the float32 decoder
+    alone peaks at 32 GiB for 1024 prompts (bench/results/sam_decoder_gpu_h100.json). So 1024
+    where the card has room for float32 too (70 GiB or more), 256 on smaller cards, 32 on a
+    CPU (the batch's masks are in memory at once and a CPU gains nothing from larger ones).
+    """
+    if device.type != "cuda":
+        return 32
+    total = torch.cuda.get_device_properties(device).total_memory
+    return 1024 if total >= 70 * 2**30 else 256
+
+
 @dataclass
 class SAMMasksConfig:
     """Segment Anything automatic masks. Defaults as LangSplat's preprocessing uses them."""
@@ -251,7 +266,8 @@ class SAMMasksConfig:
     """Label maps to make: 'default' (all of SAM's answers pooled) and/or 'whole', 'part', 'subpart'."""
     points_per_side: int = 32
     points_per_batch: Optional[int] = None
-    """Point prompts decoded together; None = 256 on GPU, 32 on CPU (memory ~ batch x 3 x image size)."""
+    """Point prompts decoded together; None = `default_points_per_batch(device)`: 1024 on a GPU of
+    70 GiB or more, 256 on smaller GPUs, 32 on CPU (memory ~ batch x 3 x image size)."""
     pred_iou_thresh: float = 0.7
     stability_score_thresh: float = 0.85
     stability_score_offset: float = 1.0
@@ -358,7 +374,7 @@ class SAMMaskGenerator:
             self.decoder_dtype = next(self.decoder.parameters(), torch.empty(0)).dtype
         # The positional encoding of the image tokens: the same for every prompt and crop.
         self._dense_pe = sam.prompt_encoder.get_dense_pe().to(self.decoder_dtype)
-        self.points_per_batch = config.points_per_batch or (256 if self.device.type == "cuda" else 32)
+        self.points_per_batch = config.points_per_batch or default_points_per_batch(self.device)
         self.point_grids = build_all_layer_point_grids(
             config.points_per_side, config.crop_n_layers, config.crop_n_points_downscale_factor
         )

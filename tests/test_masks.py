@@ -358,3 +358,15 @@ def test_fallback_separates_objects_and_levels_get_coarser():
     levels = FelzenszwalbMasksConfig(levels=("whole", "part", "subpart")).setup()(photo).label_maps
     counts = [len(torch.unique(levels[i])) for i in range(3)]
     assert counts[0] < counts[1] < counts[2]
+
+
+def test_points_per_batch_default_follows_the_device(monkeypatch):
+    """1024 prompts a batch on a GPU with room for it, 256 on a smaller card, 32 on a CPU."""
+    from types import SimpleNamespace
+
+    from lang_splat_vdb.masks import default_points_per_batch
+
+    assert default_points_per_batch(torch.device("cpu")) == 32
+    for gib, want in ((80, 1024), (141, 1024), (40, 256), (24, 256)):
+        monkeypatch.setattr(torch.cuda, "get_device_properties", lambda d, gib=gib: SimpleNamespace(total_memory=gib * 2**30))
+        assert default_points_per_batch(torch.device("cuda", 0)) == want, gib
