@@ -116,7 +116,9 @@ def run_sweep(gen, sam_cfg, images, args, device) -> dict:
     out = {}
     for name, (overrides, use_tf32) in SWEEP.items():
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = use_tf32
-        g = SAMMaskGenerator(replace(sam_cfg, **overrides), model=gen.predictor.model)
+        # 256 prompts a batch unless the row says otherwise, so that the rows compare on any card
+        # (the default depends on the card's memory: masks.default_points_per_batch).
+        g = SAMMaskGenerator(replace(sam_cfg, **{"points_per_batch": 256, **overrides}), model=gen.predictor.model)
         g(images[0])
         reset_peak(device)
         times = []
