@@ -6,11 +6,14 @@ differences from a real run are measured around rather than ignored:
   per-mask work after NMS (full-resolution masks, small-region clean-up, label maps) is
   timed separately on `--masks-per-image` synthetic masks;
 - the CLIP stage embeds `--masks-per-image` synthetic masks (ellipses of random size).
+What Semantics2D.run does around the models (read the image, hash it, write its cache entry)
+is timed too and counted in the total.
 With random weights SAM's filters are set to 0 (`--keep-all-candidates`, the default) so every
 candidate mask goes through the stability and box steps, as the strongest real candidates do.
 
     python bench/bench_semantics2d_gpu.py                       # 180 images 1296x840, vit_h
     python bench/bench_semantics2d_gpu.py --quick               # CPU smoke test (1 small image, vit_b)
+    python bench/bench_semantics2d_gpu.py --per-mask-only --device cpu   # per-mask work and files alone
 
 Writes JSON (default bench/results/semantics2d_gpu.json): images/s per stage, seconds for
 all images, peak GPU memory per stage, settings, device.
@@ -22,6 +25,7 @@ import argparse
 import json
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lang_splat_vdb.encode import OpenCLIPEncoderConfig  # noqa: E402
-from lang_splat_vdb.masks import SAMMaskGenerator, SAMMasksConfig, assemble_masks  # noqa: E402
+from lang_splat_vdb.masks import SAMMaskGenerator, SAMMasksConfig, assemble_masks, label_map_from_masks, remove_small_regions  # noqa: E402
 from timing import sync  # noqa: E402
 
 
@@ -143,6 +147,87 @@ def run_sweep(gen, sam_cfg, images, args, device) -> dict:
     return out
 
 
+def time_per_mask_work(n_masks: int, h: int, w: int, levels, sam_cfg: SAMMasksConfig, device: torch.device, repeats: int = 5) -> dict:
+    """SAM's work per mask after NMS on n_masks synthetic masks an image: the small-region
+    clean-up and the label maps (assemble_masks, and its two label-map methods apart), median
+    seconds over `repeats` images. Returns the last image's label maps too (for time_files)."""
+    times = {"small_region_clean_up": [], "label_maps": [], "label_map_paint": [], "label_map_rank": []}
+    thresh = max(sam_cfg.box_nms_thresh, sam_cfg.crop_nms_thresh)
+    for i in range(repeats):
+        segs = synthetic_masks(n_masks, h, w, device, seed=100 + i)
+        iou = torch.rand(n_masks, device=device)
+        members = torch.ones(n_masks, len(levels), dtype=torch.bool, device=device)
+        sync(device)
+        t = time.perf_counter()
+        if sam_cfg.min_mask_region_area > 0:
+            segs, members, keep = remove_small_regions(segs, iou, members, sam_cfg.min_mask_region_area, thresh)
+            iou = iou[keep]
+        sync(device)
+        t1 = time.perf_counter()
+        masks = assemble_masks(segs, iou, members, levels)
+        sync(device)
+        t2 = time.perf_counter()
+        times["small_region_clean_up"].append(t1 - t)
+        times["label_maps"].append(t2 - t1)
+        for method in ("paint", "rank"):
+            t = time.perf_counter()
+            label_map_from_masks(segs, iou, method=method)
+            sync(device)
+            times[f"label_map_{method}"].append(time.perf_counter() - t)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    return {
+        "masks_per_image": n_masks,
+        "seconds_per_image": round(med["small_region_clean_up"] + med["label_maps"], 4),
+        **{f"{k}_s": round(v, 4) for k, v in med.items()},
+        "label_map_rank_over_paint": round(med["label_map_rank"] / med["label_map_paint"], 3),
+        "label_maps": masks.label_maps,
+    }
+
+
+def time_files(image: np.ndarray, label_maps: torch.Tensor, n_masks: int, repeats: int = 5) -> dict:
+    """What Semantics2D.run does per image besides the models: read the image (PNG and JPEG),
+    hash its pixels, write its cache entry (label maps + n_masks embeddings); median seconds."""
+    from PIL import Image
+
+    from lang_splat_vdb.semantics2d import ImageSemantics, image_hash, read_image
+
+    sem = ImageSemantics(
+        label_maps=label_maps.cpu().numpy().astype(np.int32), embeddings=np.random.default_rng(0).random((n_masks, 512), np.float32),
+        scores=np.ones(n_masks, np.float32), levels=("default",) * label_maps.shape[0], model_name="bench", embed_dim=512, image_hash="",
+    )
+    times = {"read_png": [], "read_jpeg": [], "hash": [], "write_entry": []}
+    with tempfile.TemporaryDirectory() as d:
+        Image.fromarray(image).save(f"{d}/image.png")
+        Image.fromarray(image).save(f"{d}/image.jpg", quality=95)
+        for _ in range(repeats):
+            for name, fn in (("read_png", lambda: read_image(f"{d}/image.png")), ("read_jpeg", lambda: read_image(f"{d}/image.jpg")),
+                             ("hash", lambda: image_hash(image)), ("write_entry", lambda: sem.save(Path(d) / "entry.npz"))):
+                t = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    return {"seconds_per_image": round(med["read_png"] + med["hash"] + med["write_entry"], 4), **{f"{k}_s": round(v, 4) for k, v in med.items()}}
+
+
+def run_per_mask_only(args, sam_cfg: SAMMasksConfig) -> None:
+    from lang_splat_vdb.masks import resolve_device
+
+    device = resolve_device(args.device)
+    per_mask = time_per_mask_work(args.masks_per_image, args.height, args.width, tuple(args.levels.split(",")), sam_cfg, device)
+    io = time_files(make_images(1, args.height, args.width)[0], per_mask.pop("label_maps"), args.masks_per_image)
+    result = {"device": device_name(device), "torch": torch.__version__, "image": [args.height, args.width],
+              "sam_per_mask_work": per_mask, "files": io}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-images", type=int, default=180)
@@ -169,6 +254,8 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: 1 image 168x260, vit_b, 4x4 points, no crops")
+    ap.add_argument("--per-mask-only", action="store_true",
+                    help="only the per-mask work and the files (no SAM or CLIP model): e.g. on a CPU")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "semantics2d_gpu.json")
     args = ap.parse_args()
     if args.quick:
@@ -188,6 +275,9 @@ def main() -> None:
         mask_decoder_bf16=args.decoder_bf16, filter_on_low_res=args.low_res_filters,
         **({"pred_iou_thresh": 0.0, "stability_score_thresh": 0.0} if args.keep_all_candidates else {}),
     )
+    if args.per_mask_only:
+        run_per_mask_only(args, sam_cfg)
+        return
     print(f"building SAM {args.sam_type} (random weights) and CLIP {args.clip_model}", flush=True)
     t = time.perf_counter()
     gen = SAMMaskGenerator(sam_cfg)
@@ -237,21 +327,9 @@ def main() -> None:
         enc_times.append(time.perf_counter() - t)
         gen.predictor.reset_image()
 
-    # --- per-mask work after NMS, on realistic mask counts (synthetic masks)
-    post_times = []
-    for i in range(min(5, args.n_images)):
-        segs = synthetic_masks(args.masks_per_image, h, w, device, seed=100 + i)
-        cand = {
-            "iou": torch.rand(segs.shape[0], device=device),
-            "members": torch.ones(segs.shape[0], len(gen.levels), dtype=torch.bool, device=device),
-        }
-        sync(device)
-        t = time.perf_counter()
-        if sam_cfg.min_mask_region_area > 0:
-            segs, cand = gen._remove_small_regions(segs, cand)
-        assemble_masks(segs, cand["iou"], cand["members"], gen.levels)
-        sync(device)
-        post_times.append(time.perf_counter() - t)
+    # --- per-mask work after NMS, on realistic mask counts (synthetic masks), and the files
+    per_mask = time_per_mask_work(args.masks_per_image, h, w, gen.levels, sam_cfg, device)
+    io = time_files(images[0], per_mask["label_maps"], args.masks_per_image)
 
     # --- CLIP embeddings of the masks
     for img in images[: args.warmup]:
@@ -271,10 +349,10 @@ def main() -> None:
 
     n = args.n_images
     sam_s = float(np.sum(sam_times))
-    post_extra = float(np.mean(post_times)) * n if post_times else 0.0
+    post_extra = (per_mask["seconds_per_image"] + io["seconds_per_image"]) * n
     clip_s = float(np.sum(clip_times))
     result = {
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
+        "device": device_name(device),
         "torch": torch.__version__,
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "crops_per_image": len(crop_boxes),
@@ -287,10 +365,8 @@ def main() -> None:
             "masks_per_image_random_weights": float(np.mean(sam_counts)),
             "peak_gib": sam_peak,
         },
-        "sam_per_mask_work": {
-            "masks_per_image": args.masks_per_image,
-            "seconds_per_image": round(float(np.mean(post_times)), 4) if post_times else None,
-        },
+        "sam_per_mask_work": {k: v for k, v in per_mask.items() if k != "label_maps"},
+        "files": io,
         "clip": {
             "images_per_s": round(n / clip_s, 3),
             "seconds_per_image": round(clip_s / n, 4),
@@ -302,7 +378,8 @@ def main() -> None:
             "seconds": round(sam_s + post_extra + clip_s, 2),
             "seconds_for_180_images": round((sam_s + post_extra + clip_s) / n * 180, 1),
             "images_per_s": round(n / (sam_s + post_extra + clip_s), 3),
-            "note": "SAM time with random weights + per-mask work at masks_per_image + CLIP time",
+            "note": "SAM time with random weights + per-mask work at masks_per_image + reading, hashing and "
+                    "writing each image's entry + CLIP time",
         },
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

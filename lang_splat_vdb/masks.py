@@ -86,7 +86,27 @@ class MaskGenerator(Protocol):
         """JSON-able identity of everything that decides the masks (for cache keys)."""
 
 
-def label_map_from_masks(segmentations: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+def mask_boxes(segmentations: torch.Tensor) -> torch.Tensor:
+    """[M, H, W] bool -> [M, 4] int64 boxes x0, y0, x1, y1 (inclusive, as segment-anything's
+    batched_mask_to_box), computed on the masks' device from two reductions; an empty mask
+    gets (0, 0, -1, -1)."""
+    m, h, w = segmentations.shape
+    # max over uint8 rather than any over bool: 15-30x faster on a CPU (torch 2.14).
+    u8 = segmentations.view(torch.uint8)
+    rows, cols = u8.amax(2) > 0, u8.amax(1) > 0
+    y0 = rows.int().argmax(1)
+    y1 = h - 1 - rows.flip(1).int().argmax(1)
+    x0 = cols.int().argmax(1)
+    x1 = w - 1 - cols.flip(1).int().argmax(1)
+    boxes = torch.stack([x0, y0, x1, y1], 1).long()
+    empty = ~rows.any(1)
+    boxes[empty] = torch.tensor([0, 0, -1, -1], device=boxes.device)
+    return boxes
+
+
+def label_map_from_masks(
+    segmentations: torch.Tensor, scores: torch.Tensor, method: Literal["auto", "paint", "rank"] = "auto"
+) -> torch.Tensor:
     """Resolve overlapping masks into one label map: smaller masks on top.
 
     segmentations: [M, H, W] bool; scores: [M]. Returns [H, W] int64: the index of the
@@ -99,19 +119,45 @@ def label_map_from_masks(segmentations: torch.Tensor, scores: torch.Tensor) -> t
     scored higher; the large mask still owns the rest of its area. Predicted IoUs are also
     close together and noisy (most masks pass a 0.7 threshold by a few hundredths), so
     ordering by them would let noise decide which object a pixel belongs to.
+
+    method: "paint" paints the masks bottom to top, each within its box (on a CPU the
+    faster: it touches only the boxes' pixels); "rank" takes per pixel the highest rank of
+    the masks covering it in one reduction over all masks (on a GPU: no per-mask kernels
+    and syncs); "auto" picks by the masks' device. Both give the same map.
     """
+    if method not in ("auto", "paint", "rank"):
+        raise ValueError(f"label map method {method!r}: expected 'auto', 'paint' or 'rank'")
     m = int(segmentations.shape[0])
-    label = torch.full(segmentations.shape[1:], -1, dtype=torch.int64, device=segmentations.device)
+    device = segmentations.device
     if m == 0:
-        return label
-    areas = segmentations.flatten(1).sum(1).cpu().numpy()
+        return torch.full(segmentations.shape[1:], -1, dtype=torch.int64, device=device)
+    if method == "auto":
+        method = "rank" if device.type == "cuda" else "paint"
+    boxes = mask_boxes(segmentations).cpu().numpy()
+    windows = [(int(y0), int(y1) + 1, int(x0), int(x1) + 1) for x0, y0, x1, y1 in boxes]
+    u8 = segmentations.view(torch.uint8)
+    areas = torch.stack([u8[i, ya:yb, xa:xb].sum() for i, (ya, yb, xa, xb) in enumerate(windows)]).cpu().numpy()
     sc = scores.detach().float().cpu().numpy()
-    # Paint bottom to top: largest first; among equal areas lower score first, and among
-    # equal scores higher index first, so the lowest index ends on top.
+    # Bottom to top: largest first; among equal areas lower score first, and among equal
+    # scores higher index first, so the lowest index ends on top.
     order = np.lexsort((-np.arange(m), sc, -areas))
-    for i in order.tolist():
-        label[segmentations[i]] = i
-    return label
+    if method == "paint":
+        label = torch.full(segmentations.shape[1:], -1, dtype=torch.int64, device=device)
+        for i in order.tolist():
+            ya, yb, xa, xb = windows[i]
+            if yb > ya:
+                label[ya:yb, xa:xb][segmentations[i, ya:yb, xa:xb]] = i
+        return label
+    # rank: the topmost mask at a pixel is the one latest in `order`.
+    rank = torch.empty(m, dtype=torch.int32, device=device)
+    rank[torch.as_tensor(order, device=device)] = torch.arange(1, m + 1, dtype=torch.int32, device=device)
+    h, w = segmentations.shape[1:]
+    top = torch.empty(h, w, dtype=torch.int32, device=device)
+    rows = max(1, (1 << 26) // max(m * w, 1))  # bound the [M, rows, W] product to 64M elements
+    for r0 in range(0, h, rows):
+        top[r0 : r0 + rows] = (segmentations[:, r0 : r0 + rows] * rank[:, None, None]).amax(0)
+    by_rank = torch.as_tensor(np.concatenate([[-1], order]), dtype=torch.int64, device=device)
+    return by_rank[top.long()]
 
 
 def assemble_masks(
@@ -130,8 +176,10 @@ def assemble_masks(
     label_maps = torch.full((len(levels), h, w), -1, dtype=torch.int64, device=device)
     for lvl in range(len(levels)):
         idx = torch.nonzero(members[:, lvl].to(device), as_tuple=False).flatten()
-        if idx.numel():
-            local = label_map_from_masks(segmentations[idx], scores[idx])
+        if idx.numel() == m:  # the level has every mask: no copy of the masks
+            label_maps[lvl] = label_map_from_masks(segmentations, scores)
+        elif idx.numel():
+            local = label_map_from_masks(segmentations[idx], scores[idx.to(scores.device)])
             label_maps[lvl] = torch.where(local >= 0, idx[local.clamp(min=0)], local)
     visible = torch.zeros(m + 1, dtype=torch.bool, device=device)
     visible[label_maps.flatten() + 1] = True
@@ -139,7 +187,7 @@ def assemble_masks(
     remap = torch.full((m + 1,), -1, dtype=torch.int64, device=device)
     remap[keep + 1] = torch.arange(keep.numel(), device=device)
     return Masks(
-        segmentations=segmentations[keep],
+        segmentations=segmentations if keep.numel() == m else segmentations[keep],
         scores=scores[keep.to(scores.device)].float(),
         label_maps=remap[label_maps + 1].to(torch.int32),
         levels=tuple(levels),
@@ -401,7 +449,9 @@ class SAMMaskGenerator:
             cand = self._nms_across_crops(cand, crop_boxes)
         segs = self._full_masks(cand, crops, h, w)
         if self.config.min_mask_region_area > 0 and segs.shape[0]:
-            segs, cand = self._remove_small_regions(segs, cand)
+            thresh = max(self.config.box_nms_thresh, self.config.crop_nms_thresh)
+            segs, members, keep = remove_small_regions(segs, cand["iou"], cand["members"], self.config.min_mask_region_area, thresh)
+            cand = {**{k: v[keep] for k, v in cand.items()}, "members": members}
         return assemble_masks(segs, cand["iou"].float(), cand["members"], self.levels)
 
     def _encode_crops(self, crops: List[np.ndarray]) -> List[Optional[tuple]]:
@@ -555,42 +605,55 @@ class SAMMaskGenerator:
                 segs[sub, y0:y1, x0:x1] = logits > model.mask_threshold
         return segs
 
-    def _remove_small_regions(self, segs: torch.Tensor, cand: dict):
-        """Fill small holes and drop small islands per mask, then NMS again (as stock SAM)."""
-        from segment_anything.utils.amg import batched_mask_to_box
-        from torchvision.ops.boxes import batched_nms
 
-        area = self.config.min_mask_region_area
-        segs_cpu = segs.cpu().numpy()
+def remove_small_regions(segs: torch.Tensor, iou: torch.Tensor, members: torch.Tensor, min_area: int, nms_thresh: float):
+    """Fill holes and drop islands smaller than min_area pixels in every mask, then NMS again
+    per level, unchanged masks first (as stock SAM's post-processing).
 
-        def clean(i: int):
-            return (i, *clean_small_regions(segs_cpu[i], area))
+    segs: [M, H, W] bool (changed in place); iou: [M] predicted IoU (breaks ties); members:
+    [M, L] bool level membership. Returns (segs, members) of the kept masks and keep [M] bool.
+    Only each mask's box plus a one-pixel margin goes to the CPU, all of them in one copy, and
+    only the windows that changed come back.
+    """
+    from torchvision.ops.boxes import batched_nms
 
-        changed = np.zeros(len(segs_cpu), dtype=bool)
-        with ThreadPoolExecutor(max_workers=max(1, min(8, torch.get_num_threads()))) as pool:
-            for i, cleaned, ch in pool.map(clean, range(len(segs_cpu))):
-                if ch:
-                    segs_cpu[i] = cleaned
-                    changed[i] = True
-        if changed.any():
-            idx = torch.as_tensor(np.nonzero(changed)[0], device=self.device)
-            segs[idx] = torch.as_tensor(segs_cpu[changed], device=self.device)
-        keep_nonempty = segs.flatten(1).any(1)
-        new_boxes = batched_mask_to_box(segs).float()
-        # Unchanged masks first (as stock SAM); predicted IoU breaks ties deterministically.
-        priority = 2 * torch.as_tensor(~changed, device=self.device).float() + cand["iou"].clamp(0, 1)
-        thresh = max(self.config.box_nms_thresh, self.config.crop_nms_thresh)
-        members = cand["members"] & keep_nonempty[:, None]
-        for lvl in range(members.shape[1]):
-            sel = torch.nonzero(members[:, lvl]).flatten()
-            members[:, lvl] = False
-            if sel.numel():
-                kept = batched_nms(new_boxes[sel], priority[sel], torch.zeros_like(sel), thresh)
-                members[sel[kept], lvl] = True
-        keep = members.any(1)
-        out = {k: v[keep] for k, v in cand.items()}
-        out["members"] = members[keep]
-        return segs[keep], out
+    m, h, w = segs.shape
+    boxes = mask_boxes(segs)
+    windows = [_window(b, h, w) if b[2] >= 0 else (0, 0, 0, 0) for b in boxes.cpu().numpy()]
+    flat = torch.cat([segs[i, ya:yb, xa:xb].reshape(-1) for i, (ya, yb, xa, xb) in enumerate(windows)]).cpu().numpy()
+    offsets = np.cumsum([0] + [(yb - ya) * (xb - xa) for ya, yb, xa, xb in windows])
+
+    def clean(i: int) -> Optional[np.ndarray]:
+        ya, yb, xa, xb = windows[i]
+        if yb == ya:
+            return None
+        win = flat[offsets[i] : offsets[i + 1]].reshape(yb - ya, xb - xa)
+        cleaned, changed = clean_window(win, min_area, (ya > 0, yb < h, xa > 0, xb < w))
+        return cleaned if changed else None
+
+    changed = np.zeros(m, dtype=bool)
+    with ThreadPoolExecutor(max_workers=max(1, min(8, torch.get_num_threads()))) as pool:
+        for i, cleaned in enumerate(pool.map(clean, range(m))):
+            if cleaned is None:
+                continue
+            changed[i] = True
+            ya, yb, xa, xb = windows[i]
+            segs[i, ya:yb, xa:xb] = torch.from_numpy(cleaned).to(segs.device)
+            ys, xs = np.nonzero(cleaned.any(1))[0], np.nonzero(cleaned.any(0))[0]
+            boxes[i] = torch.tensor([xa + xs[0], ya + ys[0], xa + xs[-1], ya + ys[-1]] if ys.size else [0, 0, -1, -1])
+    # Unchanged masks first (as stock SAM); predicted IoU breaks ties deterministically.
+    priority = 2 * torch.as_tensor(~changed, device=iou.device).float() + iou.clamp(0, 1)
+    boxes = boxes.to(iou.device)
+    members = members & (boxes[:, 2] >= 0)[:, None].to(members.device)
+    nms_boxes = boxes.clamp(min=0).float()
+    for lvl in range(members.shape[1]):
+        sel = torch.nonzero(members[:, lvl]).flatten()
+        members[:, lvl] = False
+        if sel.numel():
+            kept = batched_nms(nms_boxes[sel], priority[sel], torch.zeros_like(sel), nms_thresh)
+            members[sel[kept], lvl] = True
+    keep = members.any(1)
+    return segs[keep], members[keep], keep
 
 
 def _valid_low_res(lowres: torch.Tensor, input_size, encoder_size: int) -> torch.Tensor:
@@ -620,29 +683,42 @@ def clean_small_regions(mask: np.ndarray, min_area: int) -> Tuple[np.ndarray, bo
     """Fill holes and drop islands smaller than min_area pixels (8-connected), as stock SAM.
 
     mask: [H, W] bool. Returns (mask, changed). Islands are removed unless all are small,
-    then the largest stays. Works on the mask's box plus a one-pixel margin: a background
-    region that reaches the margin is part of the background around the mask, never a
-    hole; regions at the image border are judged as in the full image.
+    then the largest stays. See clean_window, which does the work on the mask's box.
     """
-    import cv2
-
     ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
     if ys.size == 0:
         return mask, False
     h, w = mask.shape
-    ya, yb, xa, xb = max(ys[0] - 1, 0), min(ys[-1] + 2, h), max(xs[0] - 1, 0), min(xs[-1] + 2, w)
-    win = mask[ya:yb, xa:xb]
+    ya, yb, xa, xb = _window((xs[0], ys[0], xs[-1], ys[-1]), h, w)
+    win, changed = clean_window(mask[ya:yb, xa:xb], min_area, (ya > 0, yb < h, xa > 0, xb < w))
+    if not changed:
+        return mask, False
+    out = mask.copy()
+    out[ya:yb, xa:xb] = win
+    return out, True
+
+
+def _window(box, h: int, w: int) -> Tuple[int, int, int, int]:
+    """An inclusive x0, y0, x1, y1 box -> rows ya:yb, columns xa:xb of the box plus a
+    one-pixel margin, clipped to the image."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    return max(y0 - 1, 0), min(y1 + 2, h), max(x0 - 1, 0), min(x1 + 2, w)
+
+
+def clean_window(win: np.ndarray, min_area: int, margins: Tuple[bool, bool, bool, bool]) -> Tuple[np.ndarray, bool]:
+    """clean_small_regions on a mask's window: its box plus a one-pixel margin where the
+    image allows. margins: whether the top, bottom, left, right edge of the window is such a
+    margin (inside the image) rather than the image border. A background region that reaches
+    a margin is part of the background around the mask, never a hole; regions at the image
+    border are judged as in the full image. Returns (window, changed)."""
+    import cv2
+
     changed = False
     n, lab, stats, _ = cv2.connectedComponentsWithStats((~win).astype(np.uint8), connectivity=8)
     outside = set()
-    if ya > 0:
-        outside.update(np.unique(lab[0]).tolist())
-    if yb < h:
-        outside.update(np.unique(lab[-1]).tolist())
-    if xa > 0:
-        outside.update(np.unique(lab[:, 0]).tolist())
-    if xb < w:
-        outside.update(np.unique(lab[:, -1]).tolist())
+    for is_margin, edge in zip(margins, (lab[0], lab[-1], lab[:, 0], lab[:, -1])):
+        if is_margin:
+            outside.update(np.unique(edge).tolist())
     holes = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] < min_area and i not in outside]
     if holes:
         win = win | np.isin(lab, holes)
@@ -653,11 +729,7 @@ def clean_small_regions(mask: np.ndarray, min_area: int) -> Tuple[np.ndarray, bo
         keep = [i + 1 for i in np.nonzero(sizes >= min_area)[0]] or [int(np.argmax(sizes)) + 1]
         win = np.isin(lab, keep)
         changed = True
-    if not changed:
-        return mask, False
-    out = mask.copy()
-    out[ya:yb, xa:xb] = win
-    return out, True
+    return win, changed
 
 
 # --------------------------------------------------------------------------------------------

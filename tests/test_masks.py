@@ -14,7 +14,11 @@ from lang_splat_vdb.masks import (
     clean_small_regions,
     label_map_from_masks,
     load_sam,
+    mask_boxes,
+    remove_small_regions,
 )
+
+LABEL_MAP_METHODS = ("paint", "rank")
 
 
 def tiny_sam(seed: int = 0):
@@ -111,7 +115,8 @@ def reference_label_map(segs: np.ndarray, scores: np.ndarray) -> np.ndarray:
     return out
 
 
-def test_smaller_masks_on_top_matches_per_pixel_reference():
+@pytest.mark.parametrize("method", LABEL_MAP_METHODS)
+def test_smaller_masks_on_top_matches_per_pixel_reference(method):
     rng = np.random.default_rng(1)
     h, w = 24, 30
     segs = []
@@ -125,31 +130,52 @@ def test_smaller_masks_on_top_matches_per_pixel_reference():
     segs = np.stack(segs)
     scores = rng.random(len(segs)).astype(np.float32)
     scores[-1] = scores[3]  # and in score: the lower index wins
-    got = label_map_from_masks(torch.from_numpy(segs), torch.from_numpy(scores)).numpy()
+    segs[5] = False  # an empty mask owns nothing
+    got = label_map_from_masks(torch.from_numpy(segs), torch.from_numpy(scores), method=method).numpy()
     np.testing.assert_array_equal(got, reference_label_map(segs, scores))
 
 
-def test_small_object_inside_large_one_keeps_its_pixels():
+@pytest.mark.parametrize("method", LABEL_MAP_METHODS)
+def test_small_object_inside_large_one_keeps_its_pixels(method):
     table = np.zeros((20, 20), bool)
     table[2:18, 2:18] = True
     mug = np.zeros((20, 20), bool)
     mug[8:12, 8:12] = True
     # The table scores higher, but the mug stays visible on top of it.
-    label = label_map_from_masks(torch.from_numpy(np.stack([table, mug])), torch.tensor([0.99, 0.71])).numpy()
+    label = label_map_from_masks(torch.from_numpy(np.stack([table, mug])), torch.tensor([0.99, 0.71]), method=method).numpy()
     assert (label[mug] == 1).all()
     assert (label[table & ~mug] == 0).all()
     assert (label[~table] == -1).all()
 
 
-def test_label_map_does_not_depend_on_mask_order():
+@pytest.mark.parametrize("method", LABEL_MAP_METHODS)
+def test_label_map_does_not_depend_on_mask_order(method):
     rng = np.random.default_rng(2)
     segs = rng.random((8, 16, 16)) < 0.3
     scores = rng.random(8)
     perm = rng.permutation(8)
-    a = label_map_from_masks(torch.from_numpy(segs), torch.from_numpy(scores)).numpy()
-    b = label_map_from_masks(torch.from_numpy(segs[perm]), torch.from_numpy(scores[perm])).numpy()
+    a = label_map_from_masks(torch.from_numpy(segs), torch.from_numpy(scores), method=method).numpy()
+    b = label_map_from_masks(torch.from_numpy(segs[perm]), torch.from_numpy(scores[perm]), method=method).numpy()
     # Same owner mask per pixel, whatever order the masks came in.
     np.testing.assert_array_equal(np.where(b >= 0, perm[b], -1), a)
+
+
+def test_label_map_rejects_an_unknown_method():
+    with pytest.raises(ValueError, match="'paint' or 'rank'"):
+        label_map_from_masks(torch.ones(1, 2, 2, dtype=torch.bool), torch.ones(1), method="fast")
+
+
+def test_mask_boxes_match_segment_anything_and_mark_empty_masks():
+    from segment_anything.utils.amg import batched_mask_to_box
+
+    rng = np.random.default_rng(4)
+    segs = torch.from_numpy(rng.random((9, 13, 17)) < 0.05)
+    segs[2] = False
+    segs[4, 0, 0] = True  # a one-pixel mask in the corner
+    got = mask_boxes(segs)
+    nonempty = segs.flatten(1).any(1)
+    assert torch.equal(got[nonempty], batched_mask_to_box(segs)[nonempty])
+    assert got[2].tolist() == [0, 0, -1, -1]
 
 
 def test_hidden_masks_are_dropped_and_levels_share_rows():
@@ -184,6 +210,34 @@ def test_small_region_clean_up_matches_stock_sam_on_the_full_image():
         got, changed = clean_small_regions(mask, area)
         np.testing.assert_array_equal(got, expected, err_msg=f"trial {trial}")
         assert changed == (not np.array_equal(expected, mask))
+
+
+def test_small_region_clean_up_cleans_each_mask_within_its_box():
+    """The generator's clean-up (windows to the CPU, only changed ones back) gives every
+    kept mask exactly as clean_small_regions on the full image does, and drops masks that
+    end up empty."""
+    rng = np.random.default_rng(6)
+    h, w, area = 50, 70, 30
+    yy, xx = np.mgrid[:h, :w]
+    segs = []
+    for _ in range(14):
+        cy, cx, r = rng.integers(0, h), rng.integers(0, w), rng.integers(4, 20)
+        mask = (yy - cy) ** 2 + (xx - cx) ** 2 < r**2  # often cut by the image border
+        mask ^= rng.random(mask.shape) < 0.03  # holes and islands
+        segs.append(mask)
+    segs.append(np.zeros((h, w), bool))  # empty
+    speck = np.zeros((h, w), bool)
+    speck[3:5, 3:5] = True
+    segs.append(speck)  # one small island: stays (the largest island is kept)
+    segs = torch.from_numpy(np.stack(segs))
+    m = segs.shape[0]
+    # Box NMS at IoU 1.0 drops only exact duplicates: none here, so every non-empty mask stays.
+    out, members, keep = remove_small_regions(segs.clone(), torch.linspace(0.9, 0.8, m), torch.ones(m, 1, dtype=torch.bool), area, 1.0)
+    assert torch.nonzero(keep).flatten().tolist() == [i for i in range(m) if segs[i].any()]
+    assert members.shape == (len(out), 1) and members.all()
+    for mask, i in zip(out.numpy(), torch.nonzero(keep).flatten().tolist()):
+        expected, _ = clean_small_regions(segs[i].numpy(), area)
+        np.testing.assert_array_equal(mask, expected, err_msg=f"mask {i}")
 
 
 # --------------------------------------------------------------------------- SAM
