@@ -209,6 +209,29 @@ def time_files(image: np.ndarray, label_maps: torch.Tensor, n_masks: int, repeat
     return {"seconds_per_image": round(med["read_png"] + med["hash"] + med["write_entry"], 4), **{f"{k}_s": round(v, 4) for k, v in med.items()}}
 
 
+def time_stage_run(gen, enc, images: list, device: torch.device) -> dict:
+    """Semantics2D.run as a mapping runs it, over the images written as PNG files: reading,
+    hashing, both models and the cache entries, the file thread overlapping the models."""
+    from PIL import Image
+
+    from lang_splat_vdb.semantics2d import Semantics2D, Semantics2DConfig
+
+    with tempfile.TemporaryDirectory() as d:
+        paths = []
+        for i, img in enumerate(images):
+            paths.append(Path(d) / f"frame_{i:05d}.png")
+            Image.fromarray(img).save(paths[-1])
+        stage = Semantics2D(Semantics2DConfig(cache_dir=Path(d) / "cache"), generator=gen, encoder=enc)
+        sync(device)
+        t = time.perf_counter()
+        summary = stage.run(paths, progress=True)
+        sync(device)
+        seconds = time.perf_counter() - t
+    return {"images": len(paths), "seconds": round(seconds, 2), "seconds_per_image": round(seconds / len(paths), 4),
+            "computed": len(summary.computed),
+            "note": "random SAM weights leave few masks an image, so the per-mask work is nearly absent here"}
+
+
 def run_per_mask_only(args, sam_cfg: SAMMasksConfig) -> None:
     from lang_splat_vdb.masks import resolve_device
 
@@ -254,6 +277,8 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: 1 image 168x260, vit_b, 4x4 points, no crops")
+    ap.add_argument("--stage-images", type=int, default=0, metavar="N",
+                    help="also run the real stage (Semantics2D.run) over N of the images written as PNG files")
     ap.add_argument("--per-mask-only", action="store_true",
                     help="only the per-mask work and the files (no SAM or CLIP model): e.g. on a CPU")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "semantics2d_gpu.json")
@@ -262,6 +287,7 @@ def main() -> None:
         args.n_images, args.height, args.width = 1, 168, 260
         args.sam_type, args.points_per_side, args.crop_n_layers = "vit_b", 4, 0
         args.masks_per_image, args.warmup, args.clip_batch = 8, 0, 8
+        args.stage_images = args.stage_images or 1
         if args.out == ap.get_default("out"):
             args.out = ROOT / "bench" / "results" / "semantics2d_quick_cpu.json"
     if args.threads:
@@ -346,6 +372,7 @@ def main() -> None:
         if i % 20 == 0:
             print(f"clip image {i + 1}/{args.n_images}: {clip_times[-1]:.3f} s", flush=True)
     clip_peak = peak_gib(device)
+    stage = time_stage_run(gen, enc, images[args.warmup : args.warmup + args.stage_images], device) if args.stage_images else None
 
     n = args.n_images
     sam_s = float(np.sum(sam_times))
@@ -373,6 +400,7 @@ def main() -> None:
             "masks_per_s": round(n * args.masks_per_image / clip_s, 1),
             "peak_gib": clip_peak,
         },
+        "stage_run": stage,
         "total": {
             "images": n,
             "seconds": round(sam_s + post_extra + clip_s, 2),

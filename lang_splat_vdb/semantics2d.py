@@ -11,8 +11,9 @@ The settings key hashes every setting that changes the output (mask generator an
 weights, levels, encoder name and weights, crop mode); device, precision and batch sizes do
 not count. The image hash is SHA-256 of the decoded pixels, so renaming or re-encoding
 an image losslessly keeps its entry. Each file is written to a temporary name and renamed
-into place, so a crash loses at most the image in flight and never leaves a half file that
-looks done.
+into place, so a crash never leaves a half file that looks done; a file thread reads the next
+image and writes the last one's entry while the models work, so a kill loses at most the image
+in flight and the one being written (an image reported done is on disk).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import json
 import os
 import time
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
@@ -224,38 +226,59 @@ class Semantics2D:
         self._write_settings()
         self._remove_stale_temporaries()
         summary = Semantics2DSummary(root=self.root)
+        images = list(images)
         it = images
         if progress:
             from tqdm import tqdm
 
             it = tqdm(images, desc="masks + embeddings", unit="image")
-        for path in it:
-            key = str(path)
-            try:
-                image = read_image(path)
-            except Exception as e:  # PIL raises OSError, ValueError, DecompressionBombError...
-                reason = f"{type(e).__name__}: {e}"
-                warnings.warn(f"skipping unreadable image {path} ({reason})")
-                summary.unreadable[key] = reason
-                if on_image:
-                    on_image(key, "unreadable")
-                continue
-            h = image_hash(image)
-            summary.hashes[key] = h
-            entry = self.entry(h)
-            if entry.exists():
-                status = "cached"
-                sem_no_masks = _entry_has_no_masks(entry)
-            else:
-                status = "computed"
-                sem = self.compute(image, h, key)
-                sem.save(entry)
-                sem_no_masks = sem.no_masks
-            (summary.cached if status == "cached" else summary.computed).append(key)
-            if sem_no_masks:
+        # One thread for the files: it reads and hashes the next image and writes the last
+        # one's entry while the models work on this one. An image counts as done (summary,
+        # on_image) once its entry is on disk, and callbacks come in the images' order.
+        pending: Optional[Tuple[str, bool, Future]] = None  # the entry being written
+
+        def finish_pending() -> None:
+            nonlocal pending
+            if pending is None:
+                return
+            key, no_masks, write = pending
+            pending = None
+            write.result()
+            summary.computed.append(key)
+            if no_masks:
                 summary.no_masks.append(key)
             if on_image:
-                on_image(key, status)
+                on_image(key, "computed")
+
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="semantics2d-files") as files:
+            next_read = files.submit(_read_and_hash, images[0]) if images else None
+            try:
+                for i, path in enumerate(it):
+                    key = str(path)
+                    image, h, error = next_read.result()
+                    next_read = files.submit(_read_and_hash, images[i + 1]) if i + 1 < len(images) else None
+                    if error is not None:
+                        finish_pending()
+                        warnings.warn(f"skipping unreadable image {path} ({error})")
+                        summary.unreadable[key] = error
+                        if on_image:
+                            on_image(key, "unreadable")
+                        continue
+                    summary.hashes[key] = h
+                    entry = self.entry(h)
+                    if entry.exists():
+                        finish_pending()
+                        summary.cached.append(key)
+                        if _entry_has_no_masks(entry):
+                            summary.no_masks.append(key)
+                        if on_image:
+                            on_image(key, "cached")
+                        continue
+                    sem = self.compute(image, h, key)
+                    finish_pending()
+                    pending = (key, sem.no_masks, files.submit(sem.save, entry))
+            finally:
+                finish_pending()  # what was computed is kept, also when a later image fails
         summary.seconds = time.time() - t0
         return summary
 
@@ -284,6 +307,15 @@ class Semantics2D:
                 continue
             if pid == os.getpid() or not _pid_alive(pid):
                 tmp.unlink(missing_ok=True)
+
+
+def _read_and_hash(path) -> Tuple[Optional[np.ndarray], str, Optional[str]]:
+    """(pixels, hash, None), or (None, "", why) for an image that cannot be read."""
+    try:
+        image = read_image(path)
+    except Exception as e:  # PIL raises OSError, ValueError, DecompressionBombError...
+        return None, "", f"{type(e).__name__}: {e}"
+    return image, image_hash(image), None
 
 
 def _pid_alive(pid: int) -> bool:

@@ -121,6 +121,60 @@ def test_image_without_masks_is_recorded_not_an_error(tmp_path):
     assert Semantics2D(cfg, generator=NoMasks()).run(paths).no_masks == [str(paths[0])]  # from cache too
 
 
+class FailsOn:
+    """The fallback mask generator, raising on one image (by its top-left pixel)."""
+
+    def __init__(self, bad: np.ndarray):
+        self.inner = FelzenszwalbMasksConfig(scale=200).setup()
+        self.levels, self.bad = self.inner.levels, bad
+
+    def settings(self):
+        return self.inner.settings()
+
+    def __call__(self, image):
+        if np.array_equal(image, self.bad):
+            raise RuntimeError("out of memory (test)")
+        return self.inner(image)
+
+
+def test_done_means_on_disk_in_the_images_order(tmp_path):
+    """Entries are written while the next image is computed: an image is reported (and
+    summarised) only once its entry is on disk, and reports keep the images' order."""
+    paths = write_images(tmp_path / "images", 5)
+    cfg = config(tmp_path / "cache")
+    cfg.setup().run(paths[1:2])  # one cached in the middle
+    broken = tmp_path / "images" / "broken.png"
+    broken.write_bytes(b"not a png")
+    order = [paths[0], paths[1], broken, paths[2], paths[3], paths[4]]
+    stage = cfg.setup()
+    hashes = {str(p): image_hash(np.asarray(Image.open(p).convert("RGB"))) for p in paths}
+    seen = []
+
+    def on_image(key, status):
+        seen.append((key, status))
+        if status != "unreadable":
+            assert stage.entry(hashes[key]).exists(), key
+
+    with pytest.warns(UserWarning, match="unreadable"):
+        summary = stage.run(order, on_image=on_image)
+    expected = ["computed", "cached", "unreadable", "computed", "computed", "computed"]
+    assert seen == [(str(p), s) for p, s in zip(order, expected)]
+    assert summary.computed == [str(p) for p in (paths[0], paths[2], paths[3], paths[4])]
+
+
+def test_an_error_keeps_every_image_computed_before_it(tmp_path):
+    paths = write_images(tmp_path / "images", 4)
+    cfg = config(tmp_path / "cache")
+    bad = np.asarray(Image.open(paths[2]).convert("RGB"))
+    stage = Semantics2D(cfg, generator=FailsOn(bad))
+    with pytest.raises(RuntimeError, match="out of memory"):
+        stage.run(paths)
+    # Images 0 and 1 are on disk (1 was being written while 2 failed); a re-run computes the rest.
+    assert len(list(stage.root.glob("*.npz"))) == 2
+    summary = cfg.setup().run(paths)
+    assert summary.cached == [str(p) for p in paths[:2]] and summary.computed == [str(p) for p in paths[2:]]
+
+
 def test_kill_mid_run_loses_at_most_the_image_in_flight(tmp_path):
     paths = write_images(tmp_path / "images", 8)
     cache = tmp_path / "cache"
