@@ -19,13 +19,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from lang_splat_vdb import synthetic
-from lang_splat_vdb.evaluate import add_eval_arguments, main_eval
+# Nothing heavier than numpy at import: `lsvdb serve`'s clustering processes are spawned, and a
+# spawned process imports the parent's main module (this one) before anything else; torch
+# alone would cost each of them ~650 MB. The stages are imported where they are used.
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
+    from lang_splat_vdb import synthetic
+
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     parser.add_argument("--preset", default="small", choices=sorted(synthetic.PRESETS))
     parser.add_argument("--seed", type=int, default=0)
@@ -45,6 +47,9 @@ def main_demo(args: argparse.Namespace) -> int:
     from lang_splat_vdb.masks import FelzenszwalbMasksConfig
     from lang_splat_vdb.export import export_ply, export_recoloured
     from lang_splat_vdb.render import query_picture, visible_area
+    import torch
+
+    from lang_splat_vdb import synthetic
     from lang_splat_vdb.scene import EmbedConfig, Scene, cameras_in_frame, embed_ply
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
@@ -401,6 +406,9 @@ def main_view(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from lang_splat_vdb import synthetic
+    from lang_splat_vdb.evaluate import add_eval_arguments
+
     parser = argparse.ArgumentParser(prog="lsvdb", description="Open-vocabulary queries on Gaussian splats.")
     sub = parser.add_subparsers(dest="command", required=True)
     add_demo_arguments(sub.add_parser("demo", help="map a synthetic scene end to end and print a summary"))
@@ -416,21 +424,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 HANDLERS = {
     "demo": main_demo,
-    "synth": synthetic.main_synth,
+    "synth": "lang_splat_vdb.synthetic:main_synth",
     "embed": main_embed,
     "query": main_query,
     "export": main_export,
     "serve": main_serve,
     "view": main_view,
-    "eval": main_eval,
+    "eval": "lang_splat_vdb.evaluate:main_eval",
 }
+"""command -> its function, or "module:function" for the stages that bring their own"""
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    handler = HANDLERS[args.command]
+    if isinstance(handler, str):
+        import importlib
+
+        module, _, name = handler.partition(":")
+        handler = getattr(importlib.import_module(module), name)
     try:
-        return HANDLERS[args.command](args)
+        return handler(args)
     except ValueError as e:  # our errors say what was wrong and what to do: no traceback
         print(f"lsvdb {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -236,6 +236,21 @@ def localize(
     return objects
 
 
+def init_localize_process(parent: int) -> None:
+    """Set-up of a process that clusters for another one (the HTTP service's worker
+    processes, `service.LocalizeProcesses`): it dies with `parent` (pid), so a killed service
+    leaves no process behind; one BLAS / OpenMP thread, as the service runs its own; SciPy's
+    modules imported before the first request needs them. Imports nothing of torch's."""
+    import scipy.sparse.csgraph  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    from lang_splat_vdb.store import die_with_parent
+
+    die_with_parent(parent)
+    threadpool_limits(1)
+
+
 def neighbourhood_radius(xyz) -> float:
     """The radius `localize` uses when none is given, in xyz units.
 

@@ -270,20 +270,6 @@ class CoalescedSearch:
 # ----------------------------------------------------------------------------- clustering in processes
 
 
-def _localize_process_init(service: int) -> None:
-    """Set-up of a clustering process: it dies with the service (pid `service`: a killed
-    service leaves no process behind), one BLAS / OpenMP thread (see `_one_thread_kernels`),
-    and SciPy's modules imported before the first request needs them."""
-    import scipy.sparse.csgraph  # noqa: F401
-    import scipy.spatial  # noqa: F401
-    from threadpoolctl import threadpool_limits
-
-    from lang_splat_vdb.store import die_with_parent
-
-    die_with_parent(service)
-    threadpool_limits(1)
-
-
 class LocalizeProcesses:
     """`lang_splat_vdb.localize.localize` in worker processes when the service is busy: a
     `Scene.localizer` that lets concurrent requests keep every core working.
@@ -300,12 +286,16 @@ class LocalizeProcesses:
 
     Args:
         processes: how many (spawned, not forked: a fork would copy the service's threads
-            and memory maps in whatever state they are in).
+            and memory maps in whatever state they are in). A spawned process imports only
+            `localize` and the service's main module (`lsvdb`'s cli, light on purpose): ~60 MB
+            each, not the ~700 MB of a process that imports torch.
     """
 
     def __init__(self, processes: int):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
+
+        from lang_splat_vdb.localize import init_localize_process
 
         if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
             raise ValueError(f"localize processes must be a whole number >= 1, got {processes!r}")
@@ -315,7 +305,7 @@ class LocalizeProcesses:
         self._lock = threading.Lock()
         self._here = False  # a request thread is clustering in this process
         self._pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_localize_process_init, initargs=(os.getpid(),))
+                                         initializer=init_localize_process, initargs=(os.getpid(),))
         # The pool starts a process per task while none is idle: as many tasks at once start
         # them all now, not during the first busy moment.
         for f in [self._pool.submit(os.getpid) for _ in range(processes)]:

@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -265,8 +266,11 @@ def test_clustering_in_worker_processes_gives_each_concurrent_request_its_own_ob
 
 def test_localize_processes_cluster_like_localize_itself_alone_and_at_once():
     """A lone call clusters in its own thread; calls that come while one runs go to the
-    worker processes; every call gets what localize itself gives."""
+    worker processes; every call gets what localize itself gives, to the bit, with BLAS on
+    one thread as in the service (its products sum in another order on two)."""
     from concurrent.futures import ThreadPoolExecutor
+
+    from threadpoolctl import threadpool_limits
 
     from lang_splat_vdb.localize import localize
     from lang_splat_vdb.service import LocalizeProcesses
@@ -274,22 +278,23 @@ def test_localize_processes_cluster_like_localize_itself_alone_and_at_once():
     rng = np.random.default_rng(0)
     xyz = np.concatenate([rng.normal(c, 0.05, size=(8000, 3)) for c in ((0, 0, 0), (1, 0, 0), (0, 2, 0))])
     scores, ids, weights = rng.uniform(0.3, 0.9, len(xyz)), np.arange(len(xyz)) * 3, rng.uniform(0.1, 1, len(xyz))
-    want = localize(xyz, scores, ids, weights)
-    pool = LocalizeProcesses(2)
-    try:
-        alone = pool(xyz, scores, ids, weights)
-        assert pool.sent == 0
-        start = threading.Barrier(4)
+    with threadpool_limits(1, user_api="blas"):
+        want = localize(xyz, scores, ids, weights)
+        pool = LocalizeProcesses(2)
+        try:
+            alone = pool(xyz, scores, ids, weights)
+            assert pool.sent == 0
+            start = threading.Barrier(4)
 
-        def call(_):
-            start.wait()
-            return pool(xyz, scores, ids, weights)
+            def call(_):
+                start.wait()
+                return pool(xyz, scores, ids, weights)
 
-        with ThreadPoolExecutor(4) as threads:
-            together = list(threads.map(call, range(4)))
-        assert pool.sent >= 1
-    finally:
-        pool.close()
+            with ThreadPoolExecutor(4) as threads:
+                together = list(threads.map(call, range(4)))
+            assert pool.sent >= 1
+        finally:
+            pool.close()
     assert len(want) == 3
     for got in [alone, *together]:
         assert len(got) == len(want)
@@ -300,6 +305,22 @@ def test_localize_processes_cluster_like_localize_itself_alone_and_at_once():
             np.testing.assert_array_equal(g.aabb_min, w.aabb_min)
     with pytest.raises(ValueError, match="whole number >= 1"):
         LocalizeProcesses(0)
+
+
+def test_clustering_processes_stay_light():
+    """The service's clustering processes import neither torch nor the service (a spawned
+    process imports the parent's main module first: `lsvdb`'s cli must not bring torch)."""
+    from lang_splat_vdb.service import LocalizeProcesses
+
+    pool = LocalizeProcesses(1)
+    try:
+        loaded = pool._pool.submit(eval, "[m for m in ('torch', 'lang_splat_vdb.service') if m in __import__('sys').modules]")
+        assert loaded.result() == []
+    finally:
+        pool.close()
+    cli = subprocess.run([sys.executable, "-c", "import sys, lang_splat_vdb.cli; print('torch' in sys.modules)"],
+                         capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], check=True)
+    assert cli.stdout.strip() == "False"
 
 
 def test_a_bad_search_in_a_shared_batch_fails_only_its_own_request(run):
