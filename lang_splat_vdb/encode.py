@@ -43,8 +43,23 @@ _CHECKPOINT_SUFFIXES = (".pt", ".pth", ".bin", ".safetensors", ".ckpt", ".npz")
 
 
 def _open_clip():
-    """Import open_clip (slow) on first use, with the project's tiny model registered."""
-    import open_clip
+    """Import open_clip (slow) on first use, with the project's tiny model registered.
+
+    open_clip imports timm, and timm 0.6 imports wandb if it is installed (nerfstudio installs
+    it) only to offer logging that nothing here uses: ~3 s of every `lsvdb query`'s start on
+    this machine. So wandb is hidden while open_clip is first imported (timm then does without
+    it); a later `import wandb` (nerfstudio's) works as usual.
+    """
+    import sys
+
+    hide = "wandb" not in sys.modules and "open_clip" not in sys.modules
+    if hide:
+        sys.modules["wandb"] = None  # makes `import wandb` raise ImportError
+    try:
+        import open_clip
+    finally:
+        if hide and sys.modules.get("wandb", 0) is None:
+            del sys.modules["wandb"]
 
     if TINY_CLIP_MODEL not in open_clip.list_models():
         open_clip.add_model_config(TINY_CLIP_DIR)

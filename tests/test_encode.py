@@ -222,3 +222,15 @@ def test_text_cat_is_nearest_the_cat_crop(tiny):
     assert sim[names.index("cat")].argmax() == names.index("cat")
     correct = (sim.argmax(1) == torch.arange(len(names))).float().mean()
     assert correct >= 11 / 13, sim.argmax(1)
+
+
+def test_open_clip_is_imported_without_wandb_which_stays_importable():
+    """timm would import wandb (3 s) on open_clip's import; the encoder keeps it out, and a
+    later `import wandb` (nerfstudio's) still works."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from lang_splat_vdb.encode import _open_clip; _open_clip(); "
+            "print('wandb' in sys.modules); import wandb; print(wandb.__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.split() == ["False", "wandb"]
