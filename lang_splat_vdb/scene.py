@@ -821,7 +821,6 @@ def cameras_in_frame(cameras, capture_to_model):
 
 def _fit_to_images(cameras, images: Sequence[Path]):
     """Cameras at the images' resolution (datasets often hold downscaled images)."""
-    import torch
     from PIL import Image
 
     from lang_splat_vdb.cameras import Cameras
@@ -872,7 +871,6 @@ def _resolve_device(device: str):
 
 def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fingerprint, config: EmbedConfig) -> Path:
     """2D semantics -> contributors + lift -> store, then the run file (last)."""
-    import torch
 
     from lang_splat_vdb.lift import check_min_labelled_share
     from lang_splat_vdb.mapping import map_embeddings, store_lifted

@@ -59,7 +59,6 @@ def naive_weights(means2d, conics, opacities, radii, depths, width, height, tile
 
     Returns lists[c][y][x], T[c][y][x] and the number of pixels that stopped early."""
     C, N = radii.shape
-    tw = math.ceil(width / tile_size)
     m, q, o = means2d.tolist(), conics.tolist(), opacities.tolist()
     r, d = radii.tolist(), depths.tolist()
     out, T_out = [], []
