@@ -618,6 +618,8 @@ def remove_small_regions(segs: torch.Tensor, iou: torch.Tensor, members: torch.T
     from torchvision.ops.boxes import batched_nms
 
     m, h, w = segs.shape
+    if m == 0:
+        return segs, members, torch.zeros(0, dtype=torch.bool, device=members.device)
     boxes = mask_boxes(segs)
     windows = [_window(b, h, w) if b[2] >= 0 else (0, 0, 0, 0) for b in boxes.cpu().numpy()]
     flat = torch.cat([segs[i, ya:yb, xa:xb].reshape(-1) for i, (ya, yb, xa, xb) in enumerate(windows)]).cpu().numpy()

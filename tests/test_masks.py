@@ -238,6 +238,8 @@ def test_small_region_clean_up_cleans_each_mask_within_its_box():
     for mask, i in zip(out.numpy(), torch.nonzero(keep).flatten().tolist()):
         expected, _ = clean_small_regions(segs[i].numpy(), area)
         np.testing.assert_array_equal(mask, expected, err_msg=f"mask {i}")
+    none = remove_small_regions(torch.zeros(0, h, w, dtype=torch.bool), torch.zeros(0), torch.zeros(0, 1, dtype=torch.bool), area, 1.0)
+    assert [tuple(t.shape) for t in none] == [(0, h, w), (0, 1), (0,)]
 
 
 # --------------------------------------------------------------------------- SAM
