@@ -356,6 +356,8 @@ class EvalSettings:
     contributors_k: int = 8
     sam_checkpoint: Optional[str] = None
     """SAM masks (vit_h) instead of the weight-free fallback."""
+    felzenszwalb_scale: Optional[float] = None
+    """The fallback segmenter's scale (None: FelzenszwalbMasksConfig's default)."""
     encoder_model: Optional[str] = None
     encoder_pretrained: Optional[str] = None
     """An open_clip model and its weights instead of the tiny test model."""
@@ -410,7 +412,8 @@ def _embed_variant(variant: Variant, data: Path, runs: Path, encoder: _Encoder, 
         if settings.sam_checkpoint:
             masks = SAMMasksConfig(checkpoint=settings.sam_checkpoint, levels=variant.levels, device=device)
         else:
-            masks = FelzenszwalbMasksConfig(levels=variant.levels)
+            scale = {} if settings.felzenszwalb_scale is None else {"scale": settings.felzenszwalb_scale}
+            masks = FelzenszwalbMasksConfig(levels=variant.levels, **scale)
         enc = dataclasses.replace(encoder.config, crop=variant.crop)
         configs = [EmbedConfig(masks=_TimedConfig(masks, seconds, "masks"), encoder=_TimedConfig(enc, seconds, "encode"),
                                level=i, **base) for i in range(len(variant.levels))]
@@ -489,6 +492,10 @@ def evaluate(out: Path, settings: EvalSettings, work: Path) -> dict:
         if layout not in synthetic.LAYOUTS:
             raise ValueError(f"unknown layout {layout!r}; choose from {synthetic.LAYOUTS}")
     variants = [VARIANTS[n] for n in names]
+    if settings.felzenszwalb_scale is not None:
+        from lang_splat_vdb.masks import FelzenszwalbMasksConfig
+
+        FelzenszwalbMasksConfig(scale=settings.felzenszwalb_scale).setup()  # a bad scale fails now, not after the scenes
     device = settings.device if settings.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     encoder = _encoder_for(settings, device)
     needs_text = any(v.semantics == "masks" for v in variants)
@@ -500,7 +507,9 @@ def evaluate(out: Path, settings: EvalSettings, work: Path) -> dict:
     results = {"work": str(work), "scenes": [], "embed_dims": {}, "settings": {
         "preset": settings.preset, "scene_preset": preset.scene_preset, "scenes": [list(s) for s in scene_list],
         "variants": {v.name: dataclasses.asdict(v) for v in variants}, "encoder": encoder.name,
-        "masks": "sam" if settings.sam_checkpoint else "felzenszwalb", "concepts": encoder.concepts,
+        "masks": "sam" if settings.sam_checkpoint else (
+            "felzenszwalb" if settings.felzenszwalb_scale is None else f"felzenszwalb (scale {settings.felzenszwalb_scale:g})"),
+        "concepts": encoder.concepts,
         "contributors_k": settings.contributors_k, "device": device, "hit_margin_m": HIT_MARGIN,
         "min_box_extent_m": MIN_BOX_EXTENT, "selection_acc_iou": SELECTION_ACC_IOU,
     }}
@@ -912,6 +921,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machines)")
     parser.add_argument("--k", type=int, default=8, help="contributors kept per pixel")
     parser.add_argument("--sam-checkpoint", default=None, help="SAM (vit_h) masks instead of the fallback segmenter")
+    parser.add_argument("--felzenszwalb-scale", type=float, default=None,
+                        help="the fallback segmenter's scale (default: FelzenszwalbMasksConfig's, 300)")
     parser.add_argument("--encoder-model", default=None, help="open_clip model instead of the tiny test model")
     parser.add_argument("--encoder-pretrained", default=None, help="its open_clip tag or a local checkpoint")
     parser.add_argument("--store-results", type=Path, default=None,
@@ -954,6 +965,7 @@ def main_eval(args: argparse.Namespace) -> int:
         preset=args.preset, scenes=_parse_scenes(args.scenes),
         variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()) if args.variants else None,
         device=args.device, contributors_k=args.k, sam_checkpoint=args.sam_checkpoint,
+        felzenszwalb_scale=args.felzenszwalb_scale,
         encoder_model=args.encoder_model, encoder_pretrained=args.encoder_pretrained,
         store_results=args.store_results, figure_query=args.figure_query, progress=not args.quiet,
     )

@@ -774,6 +774,13 @@ class FelzenszwalbMaskGenerator:
     """Fallback segmenter: every region of a Felzenszwalb partition is a mask (score 1)."""
 
     def __init__(self, config: FelzenszwalbMasksConfig):
+        for name, value, ok, want in (
+            ("scale", config.scale, lambda v: v > 0, "a positive number (300 is the default; higher, larger regions)"),
+            ("sigma", config.sigma, lambda v: v >= 0, "0 or more pixels"),
+            ("min_area_fraction", config.min_area_fraction, lambda v: 0 <= v < 1, "a fraction in [0, 1)"),
+        ):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or not ok(value):
+                raise ValueError(f"FelzenszwalbMasksConfig.{name}={value!r}: give {want}.")
         self.config = config
         self.levels = _check_levels(config.levels)
 

@@ -183,6 +183,8 @@ def test_unknown_variants_and_scenes_say_what_exists(tmp_path):
         main_eval(parser.parse_args(["--out", str(tmp_path), "--preset", "ci", "--scenes", "kitchen:0", "--quiet"]))
     with pytest.raises(ValueError, match="LAYOUT:SEED"):
         main_eval(parser.parse_args(["--out", str(tmp_path), "--preset", "ci", "--scenes", "mixed:x", "--quiet"]))
+    with pytest.raises(ValueError, match="FelzenszwalbMasksConfig.scale=-5.0"):
+        main_eval(parser.parse_args(["--out", str(tmp_path), "--preset", "ci", "--felzenszwalb-scale", "-5", "--quiet"]))
 
 
 def test_lsvdb_eval_runs_the_lerf_ovs_protocols_when_given_a_label_folder(tmp_path, capsys):

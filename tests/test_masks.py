@@ -392,6 +392,9 @@ def test_bad_levels_and_image():
         FelzenszwalbMasksConfig(levels=("wholes",)).setup()
     with pytest.raises(ValueError, match=r"\[H, W, 3\] uint8"):
         FelzenszwalbMasksConfig().setup()(np.zeros((8, 8), np.float32))
+    for field, value in (("scale", 0), ("scale", float("nan")), ("sigma", -1.0), ("min_area_fraction", 1.0)):
+        with pytest.raises(ValueError, match=f"FelzenszwalbMasksConfig.{field}={value!r}"):
+            FelzenszwalbMasksConfig(**{field: value}).setup()
 
 
 # --------------------------------------------------------------------------- fallback
