@@ -275,7 +275,6 @@ def bench_kernel(ops, device, n_gauss, n_views, rounds, warmup, ks, fast=None):
         res["ratio_standalone_to_render"] = {K: res["standalone"][K]["median_ms"] / unit for K in ks}
         res["ratio_hook_to_raster"] = {K: res["hook"][K]["median_ms"] / res["raster"]["median_ms"]
                                        for K in ks}
-    del metas
     return res
 
 
