@@ -18,13 +18,26 @@ stripes, ramps, smooth noise, flat colours, white): they are trained to match LE
 negatives and to stay below cosine 0.25 to every concept, so that floors, walls and sky do
 not answer a query.
 
+`--scenes 12 --scene-share 0.15` (not the committed checkpoint's settings) also draws 15% of
+every batch from crops of rendered synthetic scenes as the mapping makes them: Felzenszwalb
+regions of the renders, cut out by mask_crops and labelled by the object that fills at least
+70% of the region (floor regions are backgrounds); the scenes' seeds (1000 and up) are none
+of the evaluation's, the demo's or the tests'. Measured (session 6), `lsvdb eval --variants
+masks` on the six default scenes, loc. acc. / top-1 / count acc. / precision / absent clean:
+committed model at its 0.50 threshold 44 / 42 / 26 / 75 / 87%, at 0.45 56 / 45 / 19 / 41 / 83%;
+with scene crops at 0.45 64 / 61 / 42 / 90 / 100% (at 0.50: 50 / 45 / 32 / 100 / 100%), held-out
+photo accuracy 0.892. Not adopted yet: on the demo scene (small, seed 0) its best "cells"
+object lands outside the cells' boxes (tests/test_scene.py asserts cat, astronaut and cells
+there), so adopting it means re-choosing those tests' concepts, the 0.45 threshold in
+query.py, and redoing the README's eval tables and demo output.
+
     .venv/bin/python scripts/train_tiny_clip.py            # writes the committed checkpoint
     .venv/bin/python scripts/train_tiny_clip.py --eval-only
 
 Prints zero-shot accuracy on held-out views (another random seed than training) and the
 cosines a query threshold has to separate; writes both into training.json. Measured on the
 project machine: 148 s with both cores free (269 CPU-seconds; 5-9 min while other jobs
-shared the cores), zero-shot accuracy 0.900 over 13 concepts.
+shared the cores), zero-shot accuracy 0.900 over 13 concepts (the scene crops add ~85 s).
 """
 
 from __future__ import annotations
@@ -260,9 +273,59 @@ def held_out_backgrounds(n: int = 120, seed: int = 54321) -> torch.Tensor:
     return make_views(background_textures(g, n), torch.arange(n), g)
 
 
+SCENE_SEED = 1000  # the first seed of the training scenes: none of eval's (0-5), the demo's or the tests'
+SCENE_PURITY = 0.7  # a region is labelled by the object covering at least this share of it
+
+
+def scene_crops(n_scenes: int) -> dict:
+    """Crops the mapping itself makes of synthetic scenes, labelled by their ground truth.
+
+    Scene i (preset "small", seed SCENE_SEED + i, layouts in turn) holds 6 of the trained
+    concepts, rotating so that each is in 5-6 of 12 scenes. Every view is rendered, cut into
+    the fallback segmenter's regions (FelzenszwalbMasksConfig's defaults, as `lsvdb embed
+    --masks felzenszwalb` does), and each region of at least 30 pixels that one object (or
+    the floor) covers for SCENE_PURITY of its area becomes a crop (masked and box crops in
+    turn) labelled with that concept (the floor: background, label k).
+
+    Returns {"views": [N, 3, 64, 64] in [0, 1], "labels": [N] int64}.
+    """
+    from lang_splat_vdb import synthetic
+    from lang_splat_vdb.masks import FelzenszwalbMasksConfig
+
+    names = list(CONCEPTS)
+    k = len(names)
+    regions_of = FelzenszwalbMasksConfig().setup()
+    views, labels = [], []
+    for i in range(n_scenes):
+        chosen = [names[(i * 5 + j) % k] for j in range(6)]
+        layout = ("mixed", "random", "periphery", "occlusion")[i % 4]
+        scene = synthetic.make_scene("small", SCENE_SEED + i, layout=layout, concepts=chosen, n_objects=6)
+        rgb, _, instance = synthetic.render_views(scene)
+        for c in range(rgb.shape[0]):
+            image = (rgb[c].clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+            owner = instance[c].long()  # 0 floor, j + 1 object j
+            for seg in regions_of(image).segmentations:
+                area = int(seg.sum())
+                if area < 30:
+                    continue
+                counts = torch.bincount(owner[seg], minlength=len(scene.objects) + 1)
+                top = int(counts.argmax())
+                if counts[top] < SCENE_PURITY * area:
+                    continue
+                word = None if top == 0 else scene.objects[top - 1].label
+                if word is not None and word not in CONCEPTS:
+                    continue
+                mode = "masked" if len(views) % 2 == 0 else "box"
+                views.append(mask_crops(image, seg[None], 64, mode=mode)[0])
+                labels.append(k if word is None else names.index(word))
+        print(f"scene crops: scene {i + 1}/{n_scenes}, {len(views)} crops", flush=True)
+    return {"views": torch.stack(views), "labels": torch.tensor(labels, dtype=torch.int64)}
+
+
 def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 120, refresh: int = 16,
           background_share: float = 0.25, undistort: bool = False,
-          model_name: str = TINY_CLIP_MODEL) -> Tuple[torch.nn.Module, dict]:
+          model_name: str = TINY_CLIP_MODEL, scenes: dict | None = None,
+          scene_share: float = 0.0) -> Tuple[torch.nn.Module, dict]:
     """Contrastive training from scratch.
 
     undistort: sample the photos at their own aspect ratio and show a fifth of them whole
@@ -275,6 +338,8 @@ def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 
     fresh views every step: making views costs more than a step of this model, and a
     slowly renewed pool keeps the data varied at a fraction of the cost. A share of the
     pool are background views (label k), whose text is the negatives.
+
+    scenes: scene_crops(...); `scene_share` of every batch is drawn from them.
     """
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
@@ -313,6 +378,11 @@ def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 
         idx = torch.randint(0, len(pool), (batch,), generator=g)
         labels = pool_labels[idx]
         views = pool[idx]
+        if scenes is not None:
+            n_scene = int(batch * scene_share)
+            pick = torch.randint(0, len(scenes["labels"]), (n_scene,), generator=g)
+            labels = torch.cat([labels[n_scene:], scenes["labels"][pick]])
+            views = torch.cat([views[n_scene:], scenes["views"][pick]])
         flip = torch.rand(batch, generator=g) < 0.5
         views = torch.where(flip.view(-1, 1, 1, 1), views.flip(3), views)
         tpl = torch.randint(0, len(TEMPLATES), (k,), generator=g).tolist()
@@ -343,6 +413,8 @@ def train(steps: int, batch: int, seed: int, lr: float, pool_per_concept: int = 
             acc = float((logits[fg, :k].argmax(1) == labels[fg]).float().mean())
             print(f"step {step:4d}  loss {loss.item():.3f}  batch acc {acc:.2f}  {time.time() - t0:6.1f} s", flush=True)
     info = {"steps": steps, "batch": batch, "seed": seed, "lr": lr, "pool_per_concept": pool_per_concept, "undistort": undistort,
+            "scene_crops": None if scenes is None else {"crops": len(scenes["labels"]), "share": scene_share,
+                                                        "first_seed": SCENE_SEED, "purity": SCENE_PURITY},
             "refresh": refresh, "background_share": background_share, "background_max_cosine": BACKGROUND_MAX_COSINE, "train_seconds": round(time.time() - t0, 1),
             "train_cpu_seconds": round(time.process_time(), 1)}
     return model, info
@@ -381,6 +453,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=TINY_CLIP_CHECKPOINT)
     ap.add_argument("--undistort", action="store_true", help="photos at their own aspect ratio (see train())")
     ap.add_argument("--eval-only", action="store_true", help="evaluate the checkpoint at --out")
+    ap.add_argument("--scenes", type=int, default=0,
+                    help="synthetic scenes whose crops join training (0, the committed checkpoint: photos only; tried: 12)")
+    ap.add_argument("--scene-share", type=float, default=0.15, help="share of every batch drawn from the scene crops")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -390,7 +465,9 @@ def main() -> None:
         model, tokenizer = build_model(pretrained=str(args.out))
         info = {}
     else:
-        model, info = train(args.steps, args.batch, args.seed, args.lr, undistort=args.undistort)
+        scenes = scene_crops(args.scenes) if args.scenes else None
+        model, info = train(args.steps, args.batch, args.seed, args.lr, undistort=args.undistort,
+                            scenes=scenes, scene_share=args.scene_share)
         save(model, args.out)
         # Evaluate what was written, through the loading path users take.
         model, tokenizer = build_model(pretrained=str(args.out))
