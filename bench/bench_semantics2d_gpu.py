@@ -150,7 +150,7 @@ def run_sweep(gen, sam_cfg, images, args, device) -> dict:
 def time_per_mask_work(n_masks: int, h: int, w: int, levels, sam_cfg: SAMMasksConfig, device: torch.device, repeats: int = 5) -> dict:
     """SAM's work per mask after NMS on n_masks synthetic masks an image: the small-region
     clean-up and the label maps (assemble_masks, and its two label-map methods apart), median
-    seconds over `repeats` images. Returns the last image's label maps too (for time_files)."""
+    seconds over `repeats` images. Returns (timings, the last image's label maps, for time_files)."""
     times = {"small_region_clean_up": [], "label_maps": [], "label_map_paint": [], "label_map_rank": []}
     thresh = max(sam_cfg.box_nms_thresh, sam_cfg.crop_nms_thresh)
     for i in range(repeats):
@@ -180,8 +180,7 @@ def time_per_mask_work(n_masks: int, h: int, w: int, levels, sam_cfg: SAMMasksCo
         "seconds_per_image": round(med["small_region_clean_up"] + med["label_maps"], 4),
         **{f"{k}_s": round(v, 4) for k, v in med.items()},
         "label_map_rank_over_paint": round(med["label_map_rank"] / med["label_map_paint"], 3),
-        "label_maps": masks.label_maps,
-    }
+    }, masks.label_maps
 
 
 def time_files(image: np.ndarray, label_maps: torch.Tensor, n_masks: int, repeats: int = 5) -> dict:
@@ -236,8 +235,9 @@ def run_per_mask_only(args, sam_cfg: SAMMasksConfig) -> None:
     from lang_splat_vdb.masks import resolve_device
 
     device = resolve_device(args.device)
-    per_mask = time_per_mask_work(args.masks_per_image, args.height, args.width, tuple(args.levels.split(",")), sam_cfg, device)
-    io = time_files(make_images(1, args.height, args.width)[0], per_mask.pop("label_maps"), args.masks_per_image)
+    per_mask, label_maps = time_per_mask_work(args.masks_per_image, args.height, args.width, tuple(args.levels.split(",")),
+                                              sam_cfg, device)
+    io = time_files(make_images(1, args.height, args.width)[0], label_maps, args.masks_per_image)
     result = {"device": device_name(device), "torch": torch.__version__, "image": [args.height, args.width],
               "sam_per_mask_work": per_mask, "files": io}
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -354,8 +354,8 @@ def main() -> None:
         gen.predictor.reset_image()
 
     # --- per-mask work after NMS, on realistic mask counts (synthetic masks), and the files
-    per_mask = time_per_mask_work(args.masks_per_image, h, w, gen.levels, sam_cfg, device)
-    io = time_files(images[0], per_mask["label_maps"], args.masks_per_image)
+    per_mask, label_maps = time_per_mask_work(args.masks_per_image, h, w, gen.levels, sam_cfg, device)
+    io = time_files(images[0], label_maps, args.masks_per_image)
 
     # --- CLIP embeddings of the masks
     for img in images[: args.warmup]:
@@ -392,7 +392,7 @@ def main() -> None:
             "masks_per_image_random_weights": float(np.mean(sam_counts)),
             "peak_gib": sam_peak,
         },
-        "sam_per_mask_work": {k: v for k, v in per_mask.items() if k != "label_maps"},
+        "sam_per_mask_work": per_mask,
         "files": io,
         "clip": {
             "images_per_s": round(n / clip_s, 3),

@@ -43,13 +43,13 @@ def main_demo(args: argparse.Namespace) -> int:
     scene, each answer checked against the ground truth: a hit when the best object's
     centroid lies inside a ground-truth box of that concept.
     """
-    from lang_splat_vdb.encode import tiny_clip_config
-    from lang_splat_vdb.masks import FelzenszwalbMasksConfig
-    from lang_splat_vdb.export import export_ply, export_recoloured
-    from lang_splat_vdb.render import query_picture, visible_area
     import torch
 
     from lang_splat_vdb import synthetic
+    from lang_splat_vdb.encode import tiny_clip_config
+    from lang_splat_vdb.export import export_ply, export_recoloured
+    from lang_splat_vdb.masks import FelzenszwalbMasksConfig
+    from lang_splat_vdb.render import query_picture, visible_area
     from lang_splat_vdb.scene import EmbedConfig, Scene, cameras_in_frame, embed_ply
 
     torch.set_num_threads(min(2, torch.get_num_threads()))

@@ -871,7 +871,6 @@ def _resolve_device(device: str):
 
 def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fingerprint, config: EmbedConfig) -> Path:
     """2D semantics -> contributors + lift -> store, then the run file (last)."""
-
     from lang_splat_vdb.lift import check_min_labelled_share
     from lang_splat_vdb.mapping import map_embeddings, store_lifted
     from lang_splat_vdb.store import Provenance, StoreConfig, open_store

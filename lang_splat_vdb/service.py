@@ -287,8 +287,8 @@ class LocalizeProcesses:
     Args:
         processes: how many (spawned, not forked: a fork would copy the service's threads
             and memory maps in whatever state they are in). A spawned process imports only
-            `localize` and the service's main module (`lsvdb`'s cli, light on purpose): ~60 MB
-            each, not the ~700 MB of a process that imports torch.
+            `localize` and the service's main module (`lsvdb`'s cli, light on purpose): 75 MiB
+            each (measured at 100k), not the ~710 MiB of a process that imports torch.
     """
 
     def __init__(self, processes: int):
