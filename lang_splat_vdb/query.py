@@ -67,11 +67,12 @@ DEFAULT_COSINE_THRESHOLDS: dict[str, float] = {
     # LangSplat / the paper's value for CLIP ViT-B-16 (0.275 in its other setting).
     "ViT-B-16": 0.26,
     # The project's tiny test model (lang_splat_vdb.encode.TINY_CLIP_MODEL, the checkpoint of
-    # its training.json). Swept 0.35..0.65 on the synthetic "small" scene (seed 0) with
-    # Felzenszwalb masks: at 0.50 the best object of "cat", "astronaut" and "cells" lies inside
-    # the right ground-truth box; 0.35 and up find no moon or coins (grey photos the tiny model
-    # confuses), 0.55 loses the astronaut and 0.60 finds nothing. Re-sweep after retraining.
-    "LSVDB-Tiny": 0.50,
+    # its training.json, trained with scene crops). Swept on the six default evaluation scenes
+    # with Felzenszwalb masks (`lsvdb eval --variants masks`, session 7): see the README's
+    # "Evaluation". On the "small" scene (seed 0) 0.40 and 0.45 find cat, astronaut and cells
+    # inside their boxes, 0.50 loses the cat; moon and coins are found at none of them.
+    # Re-sweep after retraining.
+    "LSVDB-Tiny": 0.45,
     # Oracle runs (LookupTextEncoder): an object's Gaussians carry its concept's own vector
     # (cosine ~1), other concepts' vectors are random (|cosine| ~ 1 / sqrt(D)).
     "oracle-concepts": 0.5,

@@ -18,26 +18,22 @@ stripes, ramps, smooth noise, flat colours, white): they are trained to match LE
 negatives and to stay below cosine 0.25 to every concept, so that floors, walls and sky do
 not answer a query.
 
-`--scenes 12 --scene-share 0.15` (not the committed checkpoint's settings) also draws 15% of
-every batch from crops of rendered synthetic scenes as the mapping makes them: Felzenszwalb
-regions of the renders, cut out by mask_crops and labelled by the object that fills at least
-70% of the region (floor regions are backgrounds); the scenes' seeds (1000 and up) are none
-of the evaluation's, the demo's or the tests'. Measured (session 6), `lsvdb eval --variants
-masks` on the six default scenes, loc. acc. / top-1 / count acc. / precision / absent clean:
-committed model at its 0.50 threshold 44 / 42 / 26 / 75 / 87%, at 0.45 56 / 45 / 19 / 41 / 83%;
-with scene crops at 0.45 64 / 61 / 42 / 90 / 100% (at 0.50: 50 / 45 / 32 / 100 / 100%), held-out
-photo accuracy 0.892. Not adopted yet: on the demo scene (small, seed 0) its best "cells"
-object lands outside the cells' boxes (tests/test_scene.py asserts cat, astronaut and cells
-there), so adopting it means re-choosing those tests' concepts, the 0.45 threshold in
-query.py, and redoing the README's eval tables and demo output.
+15% of every batch comes from crops of rendered synthetic scenes as the mapping makes them
+(`--scenes 12 --scene-share 0.15`, the defaults): Felzenszwalb regions of the renders, cut out
+by mask_crops and labelled by the object that fills at least 70% of the region (floor regions
+are backgrounds); the scenes' seeds (1000 and up) are none of the evaluation's, the demo's or
+the tests'. Measured (session 7), `lsvdb eval --variants masks` on the six default scenes,
+loc. acc. / top-1 / count acc. / precision / absent clean: photos only (`--scenes 0`, the
+checkpoint before) at its 0.50 threshold 44 / 42 / 26 / 75 / 87%; with scene crops at 0.45
+(query.py) 72 / 68 / 48 / 91 / 100%; held-out photo accuracy 0.900 against 0.895.
 
     .venv/bin/python scripts/train_tiny_clip.py            # writes the committed checkpoint
     .venv/bin/python scripts/train_tiny_clip.py --eval-only
 
 Prints zero-shot accuracy on held-out views (another random seed than training) and the
 cosines a query threshold has to separate; writes both into training.json. Measured on the
-project machine: 148 s with both cores free (269 CPU-seconds; 5-9 min while other jobs
-shared the cores), zero-shot accuracy 0.900 over 13 concepts (the scene crops add ~85 s).
+project machine: 218 s with both cores free (~60 s to map the 12 scenes' crops, 155 s of
+training), zero-shot accuracy 0.895 over 13 concepts.
 """
 
 from __future__ import annotations
@@ -453,8 +449,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=TINY_CLIP_CHECKPOINT)
     ap.add_argument("--undistort", action="store_true", help="photos at their own aspect ratio (see train())")
     ap.add_argument("--eval-only", action="store_true", help="evaluate the checkpoint at --out")
-    ap.add_argument("--scenes", type=int, default=0,
-                    help="synthetic scenes whose crops join training (0, the committed checkpoint: photos only; tried: 12)")
+    ap.add_argument("--scenes", type=int, default=12,
+                    help="synthetic scenes whose crops join training (0: photos only, the checkpoint before session 7)")
     ap.add_argument("--scene-share", type=float, default=0.15, help="share of every batch drawn from the scene crops")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
