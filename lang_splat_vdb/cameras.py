@@ -281,9 +281,16 @@ class Cameras:
     @classmethod
     def from_nerfstudio_frames(cls, meta: dict, source: str = "transforms.json") -> "Cameras":
         """Cameras from a parsed transforms.json dict (frames kept in file order)."""
+        if not isinstance(meta, dict):
+            raise ValueError(f"{source} holds a JSON {type(meta).__name__}, not an object; is it a nerfstudio "
+                             "transforms.json?")
         frames = meta.get("frames")
-        if not frames:
-            raise ValueError(f"{source} has no 'frames'; is it a nerfstudio transforms.json?")
+        if not frames or not isinstance(frames, list):
+            raise ValueError(f"{source} has no 'frames' list; is it a nerfstudio transforms.json?")
+        for i, f in enumerate(frames):
+            if not isinstance(f, dict) or "file_path" not in f or "transform_matrix" not in f:
+                raise ValueError(f"{source}: frame {i} needs a 'file_path' and a 'transform_matrix' (got "
+                                 f"{sorted(f) if isinstance(f, dict) else type(f).__name__})")
         model = meta.get("camera_model", "OPENCV")
         if model not in ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "SIMPLE_RADIAL", "RADIAL"):
             raise ValueError(

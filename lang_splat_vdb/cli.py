@@ -225,6 +225,10 @@ def main_embed(args: argparse.Namespace) -> int:
     n = info["scene"].get("n_gaussians")
     print(f"embedded {info['n_embedded']:,} of {n:,} Gaussians with {info['provenance']['encoder_name']} "
           f"in {time.perf_counter() - t0:.1f} s -> {run}")
+    images = (info.get("mapping") or {}).get("images") or {}
+    if images.get("unreadable") or images.get("no_masks"):
+        print(f"images: {images.get('unreadable', 0)} unreadable (skipped, see the warnings above), "
+              f"{images.get('no_masks', 0)} without masks")
     print(f"query it: lsvdb query {run} \"cat\"   (or lsvdb serve {run})")
     return 0
 

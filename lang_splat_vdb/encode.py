@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lang_splat_vdb.masks import file_fingerprint, resolve_device
+from lang_splat_vdb.masks import file_fingerprint, load_error_reason, resolve_device
 
 TINY_CLIP_DIR = Path(__file__).parent / "assets" / "tiny_clip"
 TINY_CLIP_MODEL = "LSVDB-Tiny"
@@ -229,15 +229,15 @@ class OpenCLIPEncoder:
                 cache_dir=str(config.download_dir) if config.download_dir else None,
             )
         except Exception as e:
-            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            reason = load_error_reason(e)
             if pretrained and Path(pretrained).is_file():
                 raise ValueError(
-                    f"{pretrained} is not an open_clip {config.model_name} checkpoint ({type(e).__name__}: {first}). "
+                    f"{pretrained} is not an open_clip {config.model_name} checkpoint ({reason}). "
                     f"Give a checkpoint of that architecture, or the model name it was trained as."
                 ) from e
             if pretrained:
                 raise ValueError(
-                    f"could not get open_clip weights {config.model_name}/{pretrained} ({type(e).__name__}: {first}). "
+                    f"could not get open_clip weights {config.model_name}/{pretrained} ({reason}). "
                     "Without internet, download the checkpoint elsewhere and pass its path as pretrained."
                 ) from e
             raise

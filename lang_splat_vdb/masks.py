@@ -229,6 +229,17 @@ def file_fingerprint(path: Path) -> str:
     return f"{path.name}:{size}:{h.hexdigest()[:16]}"
 
 
+def load_error_reason(e: BaseException) -> str:
+    """Why a checkpoint failed to load, in one line: for torch.load(weights_only=True) the
+    unpickler's own reason, not torch's advice to turn weights_only off (unsafe, and wrong
+    for a file that is no checkpoint at all)."""
+    text = str(e)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    first = next((line.strip() for line in text.splitlines() if line.strip()), "")
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
+
+
 # --------------------------------------------------------------------------------------------
 # SAM
 
@@ -248,7 +259,7 @@ def load_sam(model_type: str, checkpoint: Optional[Path], random_init: bool = Fa
             return sam_model_registry[model_type](checkpoint=None)
         raise ValueError(
             f"SAM needs a checkpoint: download the {model_type} weights from {url} and pass "
-            "its path (--masks.checkpoint PATH), or choose the weight-free fallback segmenter "
+            "its path (`lsvdb embed --sam-checkpoint PATH`, ns-train's --pipeline.model.semantics.masks.checkpoint PATH), or choose the weight-free fallback segmenter "
             "(FelzenszwalbMasksConfig) explicitly."
         )
     path = Path(checkpoint).expanduser()
@@ -261,8 +272,8 @@ def load_sam(model_type: str, checkpoint: Optional[Path], random_init: bool = Fa
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling errors come in many types
         raise ValueError(
-            f"{path} is not a SAM checkpoint: torch.load failed ({type(e).__name__}: "
-            f"{str(e).splitlines()[0] if str(e) else ''}). Download the {model_type} weights from {url}."
+            f"{path} is not a SAM checkpoint: torch.load failed ({load_error_reason(e)}). "
+            f"Download the {model_type} weights from {url}."
         ) from e
     if not isinstance(state, dict):
         raise ValueError(f"{path} is not a SAM checkpoint (holds a {type(state).__name__}, not a state dict). Download the {model_type} weights from {url}.")
@@ -278,8 +289,9 @@ def load_sam(model_type: str, checkpoint: Optional[Path], random_init: bool = Fa
             if keys
         )
         raise ValueError(
-            f"{path} is not a SAM {model_type} checkpoint: {what}. Check --masks.model-type "
-            f"against the file (vit_h, vit_l, vit_b), or download the {model_type} weights from {url}."
+            f"{path} is not a SAM {model_type} checkpoint: {what}. Check the model type ("
+            f"`lsvdb embed --sam-model`, ns-train's --pipeline.model.semantics.masks.model-type) against the file "
+            f"(vit_h, vit_l, vit_b), or download the {model_type} weights from {url}."
         )
     sam.load_state_dict(state)
     return sam
@@ -377,6 +389,36 @@ class SAMMasksConfig:
         }
 
 
+def _check_fields(config, rules) -> None:
+    """ValueError naming the config's first field that breaks its rule. Rules are (name, int
+    or float, ok(value), what to give); a name ending in "?" may also be None."""
+    for name, kind, ok, want in rules:
+        optional = name.endswith("?")
+        name = name.rstrip("?")
+        value = getattr(config, name)
+        if optional and value is None:
+            continue
+        number = isinstance(value, (int, np.integer)) if kind is int else isinstance(value, (int, float, np.number))
+        if isinstance(value, bool) or not number or not np.isfinite(value) or not ok(value):
+            raise ValueError(f"{type(config).__name__}.{name}={value!r}: give {want}.")
+
+
+_SAM_FIELD_RULES = (
+    ("points_per_side", int, lambda v: v >= 1, "a whole number of 1 or more (32, LangSplat's, is the default)"),
+    ("points_per_batch?", int, lambda v: v >= 1, "a whole number of 1 or more, or None for the device's default"),
+    ("encoder_batch", int, lambda v: v >= 1, "a whole number of 1 or more"),
+    ("pred_iou_thresh", float, lambda v: 0 <= v <= 1, "a number in [0, 1] (0.7 is the default)"),
+    ("stability_score_thresh", float, lambda v: 0 <= v <= 1, "a number in [0, 1] (0.85 is the default)"),
+    ("stability_score_offset", float, lambda v: v >= 0, "0 or more (1.0 is the default)"),
+    ("box_nms_thresh", float, lambda v: 0 < v <= 1, "an IoU in (0, 1] (0.7 is the default)"),
+    ("crop_n_layers", int, lambda v: v >= 0, "a whole number of 0 or more (1 is the default)"),
+    ("crop_nms_thresh", float, lambda v: 0 < v <= 1, "an IoU in (0, 1] (0.7 is the default)"),
+    ("crop_overlap_ratio", float, lambda v: 0 <= v < 1, "a fraction in [0, 1)"),
+    ("crop_n_points_downscale_factor", int, lambda v: v >= 1, "a whole number of 1 or more"),
+    ("min_mask_region_area", float, lambda v: v >= 0, "0 or more pixels (100 is the default)"),
+)
+
+
 class SAMMaskGenerator:
     """SAM automatic masks, with SAM's three answers per point kept apart as levels.
 
@@ -395,10 +437,7 @@ class SAMMaskGenerator:
 
         self.config = config
         self.levels = _check_levels(config.levels)
-        for name in ("points_per_batch", "encoder_batch"):
-            value = getattr(config, name)
-            if value is not None and (not isinstance(value, int) or value < 1):
-                raise ValueError(f"SAMMasksConfig.{name}={value!r}: give a whole number of 1 or more.")
+        _check_fields(config, _SAM_FIELD_RULES)
         self.device = resolve_device(config.device)
         self._injected = None if model is None else type(model).__name__
         sam = model if model is not None else load_sam(config.model_type, config.checkpoint, config.random_init)
@@ -774,13 +813,11 @@ class FelzenszwalbMaskGenerator:
     """Fallback segmenter: every region of a Felzenszwalb partition is a mask (score 1)."""
 
     def __init__(self, config: FelzenszwalbMasksConfig):
-        for name, value, ok, want in (
-            ("scale", config.scale, lambda v: v > 0, "a positive number (300 is the default; higher, larger regions)"),
-            ("sigma", config.sigma, lambda v: v >= 0, "0 or more pixels"),
-            ("min_area_fraction", config.min_area_fraction, lambda v: 0 <= v < 1, "a fraction in [0, 1)"),
-        ):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or not ok(value):
-                raise ValueError(f"FelzenszwalbMasksConfig.{name}={value!r}: give {want}.")
+        _check_fields(config, (
+            ("scale", float, lambda v: v > 0, "a positive number (300 is the default; higher, larger regions)"),
+            ("sigma", float, lambda v: v >= 0, "0 or more pixels"),
+            ("min_area_fraction", float, lambda v: 0 <= v < 1, "a fraction in [0, 1)"),
+        ))
         self.config = config
         self.levels = _check_levels(config.levels)
 

@@ -699,7 +699,10 @@ def embed_ply(
     if not ply.is_file():
         raise RunError(f"PLY {ply} does not exist")
     gaussians = Gaussians.read_ply(ply)
-    meta = json.loads(transforms.read_text())
+    try:
+        meta = json.loads(transforms.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunError(f"{transforms} is not valid JSON ({e}); --data must be a nerfstudio dataset") from None
     cameras = Cameras.from_nerfstudio_frames(meta, source=str(transforms))  # capture frame
     applied = applied_transform_of(data)
     ctt = None
@@ -720,23 +723,14 @@ def embed_ply(
     cameras = _fit_to_images(cameras, images)
     cameras_model = cameras_in_frame(cameras, np.linalg.inv(m2c))
     out.mkdir(parents=True, exist_ok=True)
-    _clear_run(out, config)
-    scene_path = out / "scene.ply"
-    if copy_ply:
-        if scene_path.exists() or scene_path.is_symlink():
-            scene_path.unlink()
-        try:
-            os.link(ply, scene_path)
-        except OSError:
-            shutil.copy2(ply, scene_path)
-        scene_rec = {"kind": "ply", "path": "scene.ply"}
-    else:
-        scene_rec = {"kind": "ply", "path": str(ply.resolve())}
+    _check_run_not_served(out, config)
+    scene_rec = {"kind": "ply", "path": "scene.ply" if copy_ply else str(ply.resolve())}
     sha = _file_sha256(ply)
     scene_rec.update(n_gaussians=gaussians.n, sha256=sha)
     frames = {"model": ply_frame, "model_to_capture": m2c.tolist(),
               "capture_to_training": None if ctt is None else ctt.tolist()}
-    return _embed(out, gaussians, cameras_model, images, root, scene_rec, frames, sha, config)
+    return _embed(out, gaussians, cameras_model, images, root, scene_rec, frames, sha, config,
+                  scene_ply=ply if copy_ply else None)
 
 
 def embed_config_of_run(trainer_config) -> EmbedConfig:
@@ -781,7 +775,7 @@ def embed_nerfstudio(
     dataset = dataset_of(rec.config, data)
     out = Path(out) if out is not None else rec.run_dir
     out.mkdir(parents=True, exist_ok=True)
-    _clear_run(out, config)
+    _check_run_not_served(out, config)
     try:
         cfg_rel = os.path.relpath(rec.config_path.resolve(), out.resolve())
     except ValueError:  # another drive
@@ -825,12 +819,22 @@ def _fit_to_images(cameras, images: Sequence[Path]):
 
     from lang_splat_vdb.cameras import Cameras
 
-    first = next((p for p in images if Path(p).is_file()), None)
-    if first is None:
-        raise RunError(f"none of the dataset's {len(images)} images exist (first: {images[0] if images else None}); "
-                       f"check --data")
-    with Image.open(first) as im:
-        w, h = im.size
+    sizes: dict = {}  # (w, h) -> paths; headers only. Unreadable images are skipped later, with a warning.
+    for p in images:
+        try:
+            with Image.open(p) as im:
+                sizes.setdefault(im.size, []).append(p)
+        except (OSError, ValueError):
+            continue
+    if not sizes:
+        raise RunError(f"none of the dataset's {len(images)} images exist or can be read (first: "
+                       f"{images[0] if images else None}); check --data")
+    if len(sizes) > 1:  # now, not after the 2D stage has run over all of them
+        found = "; ".join(f"{w}x{h}: {len(ps)} (e.g. {ps[0]})"
+                          for (w, h), ps in sorted(sizes.items(), key=lambda kv: -len(kv[1])))
+        raise RunError(f"the dataset's images have {len(sizes)} sizes ({found}); all images of a dataset must "
+                       "have one size")
+    (w, h), = sizes
     if (w, h) == (cameras.width, cameras.height):
         return cameras
     Ks = cameras.Ks.clone().double()
@@ -840,9 +844,8 @@ def _fit_to_images(cameras, images: Sequence[Path]):
                    distortion=cameras.distortion)
 
 
-def _clear_run(out: Path, config: "EmbedConfig") -> None:
-    """Before anything in `out` changes: refuse when a process has the run's store open;
-    then remove the run file: until the embedding ends, the folder is unfinished."""
+def _check_run_not_served(out: Path, config: "EmbedConfig") -> None:
+    """Refuse when a process has the run's own store open (a running `lsvdb serve` or viewer)."""
     store = config.store
     if store is None or (store.backend == "edge" and store.path is None):
         from lang_splat_vdb.store import StoreConfig
@@ -850,7 +853,17 @@ def _clear_run(out: Path, config: "EmbedConfig") -> None:
         path = out / "store"
         if (path / "manifest.json").is_file():
             _check_not_in_use(StoreConfig(path=path) if store is None else dataclasses.replace(store, path=path))
-    (out / RUN_FILE).unlink(missing_ok=True)
+
+
+def _link_scene(ply: Path, out: Path) -> None:
+    """The PLY as RUN/scene.ply: a hard link where the file system allows, else a copy."""
+    scene_path = out / "scene.ply"
+    if scene_path.exists() or scene_path.is_symlink():
+        scene_path.unlink()
+    try:
+        os.link(ply, scene_path)
+    except OSError:
+        shutil.copy2(ply, scene_path)
 
 
 def _file_sha256(path: Path) -> str:
@@ -869,8 +882,14 @@ def _resolve_device(device: str):
     return torch.device(device)
 
 
-def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fingerprint, config: EmbedConfig) -> Path:
-    """2D semantics -> contributors + lift -> store, then the run file (last)."""
+def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fingerprint, config: EmbedConfig,
+           scene_ply: Optional[Path] = None) -> Path:
+    """2D semantics -> contributors + lift -> store, then the run file (last).
+
+    An earlier run in `out` stays whole and usable until the lift has succeeded (bad
+    settings, missing weights or unreadable data fail before it changes): only then are its
+    run file removed, its scene replaced by `scene_ply` (if given) and its store rebuilt, and
+    until the new run file is written the folder is unfinished."""
     from lang_splat_vdb.lift import check_min_labelled_share
     from lang_splat_vdb.mapping import map_embeddings, store_lifted
     from lang_splat_vdb.store import Provenance, StoreConfig, open_store
@@ -910,6 +929,11 @@ def _embed(out: Path, gaussians, cameras, images, dataset, scene_rec, frames, fi
 
     provenance = Provenance(checkpoint_sha256=fingerprint, encoder_name=encoder_rec["name"], encoder_dim=int(dim),
                             frame="capture")
+    if own_store:
+        _check_not_in_use(store_cfg)  # it may have been opened since the start
+    (out / RUN_FILE).unlink(missing_ok=True)  # from here on the folder is unfinished
+    if scene_ply is not None:
+        _link_scene(scene_ply, out)
     if own_store:
         shutil.rmtree(store_cfg.path, ignore_errors=True)
     from lang_splat_vdb.reconstruct import apply_map
@@ -1017,7 +1041,7 @@ def _mask_semantics(out: Path, cameras, images, config: EmbedConfig):
                    "embed_dim": dim, "name": f"open_clip:{enc_cfg.model_name}/{settings['weights']}"}
     mapping_rec = {"semantics": "masks", "masks": masks_cfg.settings(), "encoder": settings,
                    "images": {"computed": len(summary.computed), "cached": len(summary.cached),
-                              "unreadable": len(summary.unreadable)}}
+                              "unreadable": len(summary.unreadable), "no_masks": len(summary.no_masks)}}
     return view, dim, encoder_rec, mapping_rec
 
 

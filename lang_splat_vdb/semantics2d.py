@@ -135,6 +135,13 @@ def read_image(path: Union[str, Path]) -> np.ndarray:
     from PIL import Image
 
     with Image.open(path) as im:
+        if im.mode.startswith("I;16") or im.mode == "I":
+            # 16-bit greyscale (PNG, TIFF): Pillow's convert("RGB") clips it to 255, a white
+            # image; keep its top 8 bits instead, as it does for 16-bit RGB.
+            # (Mode "I" whose values all fit in 8 bits is taken as 8-bit.)
+            values = np.asarray(im).astype(np.int64).clip(0, 65535)
+            grey = (values if im.mode == "I" and values.max(initial=0) <= 255 else values >> 8).astype(np.uint8)
+            return np.repeat(grey[..., None], 3, axis=2)
         return np.asarray(im.convert("RGB"), dtype=np.uint8)
 
 
@@ -266,10 +273,11 @@ class Semantics2D:
                         continue
                     summary.hashes[key] = h
                     entry = self.entry(h)
-                    if entry.exists():
+                    no_masks = _cached_entry_has_no_masks(entry) if entry.exists() else None
+                    if no_masks is not None:
                         finish_pending()
                         summary.cached.append(key)
-                        if _entry_has_no_masks(entry):
+                        if no_masks:
                             summary.no_masks.append(key)
                         if on_image:
                             on_image(key, "cached")
@@ -328,9 +336,16 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _entry_has_no_masks(path: Path) -> bool:
-    with np.load(path, allow_pickle=False) as z:
-        return z["embeddings"].shape[0] == 0
+def _cached_entry_has_no_masks(path: Path) -> Optional[bool]:
+    """Whether a cached entry holds no masks; None (with a warning, the file removed) for an
+    entry that cannot be read, e.g. cut short by a full disk or edited: it is computed again."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return z["embeddings"].shape[0] == 0
+    except Exception as e:  # zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError...
+        warnings.warn(f"cache entry {path} is damaged ({type(e).__name__}: {e}); computing it again")
+        path.unlink(missing_ok=True)
+        return None
 
 
 def semantics2d(

@@ -348,7 +348,7 @@ def test_bfloat16_decoder_gives_nearly_the_same_logits_and_leaves_the_shared_mod
 
 
 def test_random_sam_with_default_thresholds_gives_no_masks_not_an_error():
-    gen = SAMMaskGenerator(SAMMasksConfig(points_per_side=4, crop_n_layers=0, device="cpu", pred_iou_thresh=5.0), model=tiny_sam())
+    gen = SAMMaskGenerator(SAMMasksConfig(points_per_side=4, crop_n_layers=0, device="cpu"), model=tiny_sam())
     masks = gen(make_image())
     assert len(masks) == 0
     assert masks.label_maps.shape == (1, 96, 128) and (masks.label_maps == -1).all()
@@ -377,6 +377,17 @@ def test_garbage_file_is_not_a_sam_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="is not a SAM checkpoint") as e:
         load_sam("vit_b", bad)
     assert str(bad) in str(e.value)
+    assert "weights_only" not in str(e.value)  # torch's advice to unpickle it unsafely is not passed on
+
+
+@pytest.mark.parametrize("field, value", [
+    ("points_per_side", 0), ("points_per_side", -4), ("points_per_side", 8.5), ("pred_iou_thresh", 1.5),
+    ("stability_score_thresh", 2.0), ("box_nms_thresh", -1.0), ("crop_n_layers", -1), ("crop_overlap_ratio", 1.0),
+    ("min_mask_region_area", -1), ("points_per_batch", 0), ("encoder_batch", True),
+])
+def test_bad_sam_settings_are_refused_by_name_before_any_image(field, value):
+    with pytest.raises(ValueError, match=rf"SAMMasksConfig\.{field}={value!r}: give "):
+        SAMMaskGenerator(SAMMasksConfig(device="cpu", **{field: value}), model=tiny_sam())
 
 
 def test_other_weights_are_not_a_sam_checkpoint(tmp_path):

@@ -207,3 +207,66 @@ def test_embedding_again_while_the_run_is_served_is_refused(oracle_run):
             embed_ply(data / "scene.ply", data, run, EmbedConfig(semantics="oracle", progress=False))
         assert served.query("cat")  # untouched
     assert read_run_info(run)["n_embedded"] > 0
+
+
+def test_a_failed_embedding_leaves_the_earlier_run_whole(oracle_run, tmp_path):
+    """Bad settings or data fail before the run folder changes: the earlier run still opens
+    and answers, with its run file, scene and store."""
+    _, data, run = oracle_run
+    keep = tmp_path / "keep"
+    shutil.copytree(run, keep)
+    before = read_run_info(keep)
+    for config in (EmbedConfig(semantics="oracle", contributors_k=0, progress=False),
+                   EmbedConfig(semantics="oracle", min_labelled_share=2.0, progress=False),
+                   EmbedConfig(semantics="masks", masks=None, progress=False)):  # SAM without a checkpoint
+        with pytest.raises((ValueError, RunError)):
+            embed_ply(data / "scene.ply", data, keep, config)
+        assert read_run_info(keep) == before
+    with Scene.open(keep) as scene:
+        assert scene.query("cat")
+
+
+def _dataset_copy(data, dest):
+    shutil.copytree(data, dest)
+    return dest, json.loads((dest / "transforms.json").read_text())
+
+
+def test_a_damaged_first_image_is_skipped_like_any_other(oracle_run, tmp_path):
+    _, data, _ = oracle_run
+    d, meta = _dataset_copy(data, tmp_path / "data")
+    (d / meta["frames"][0]["file_path"]).write_bytes(b"")  # zero bytes
+    from lang_splat_vdb.encode import tiny_clip_config
+    from lang_splat_vdb.masks import FelzenszwalbMasksConfig
+
+    cfg = EmbedConfig(masks=FelzenszwalbMasksConfig(), encoder=tiny_clip_config(device="cpu"), device="cpu", progress=False)
+    with pytest.warns(UserWarning, match="skipping unreadable image .*frame_00001"):
+        run = embed_ply(d / "scene.ply", d, tmp_path / "run", cfg)
+    info = read_run_info(run)
+    assert info["n_embedded"] > 0 and info["mapping"]["images"]["unreadable"] == 1
+
+
+def test_images_of_two_sizes_are_refused_before_the_2d_stage_naming_them(oracle_run, tmp_path):
+    from PIL import Image
+
+    _, data, _ = oracle_run
+    d, meta = _dataset_copy(data, tmp_path / "data")
+    odd = d / meta["frames"][0]["file_path"]
+    with Image.open(odd) as im:
+        im.resize((im.width * 2, im.height * 2)).save(odd)
+    with pytest.raises(RunError, match=r"2 sizes .*1 \(e\.g\. .*frame_00001"):
+        embed_ply(d / "scene.ply", d, tmp_path / "run", EmbedConfig(semantics="oracle", progress=False))
+    assert not (tmp_path / "run" / "semantics2d").exists()
+
+
+@pytest.mark.parametrize("text, what", [
+    ('{"frames": [', "is not valid JSON"),
+    ("[1, 2]", "holds a JSON list"),
+    ('{"frames": [{"transform_matrix": []}]}', "frame 0 needs a 'file_path'"),
+])
+def test_a_malformed_transforms_json_is_named(oracle_run, tmp_path, text, what):
+    _, data, _ = oracle_run
+    d, _ = _dataset_copy(data, tmp_path / "data")
+    (d / "transforms.json").write_text(text)
+    with pytest.raises((RunError, ValueError), match=what) as e:
+        embed_ply(d / "scene.ply", d, tmp_path / "run", EmbedConfig(semantics="oracle", progress=False))
+    assert "transforms.json" in str(e.value)

@@ -111,6 +111,30 @@ class NoMasks:
         return Masks(torch.zeros(0, h, w, dtype=torch.bool), torch.zeros(0), torch.full((1, h, w), -1, dtype=torch.int32), self.levels)
 
 
+def test_a_damaged_cache_entry_is_computed_again_with_a_warning(tmp_path):
+    paths = write_images(tmp_path / "images", 2)
+    cfg = config(tmp_path / "cache")
+    first = cfg.setup().run(paths)
+    entry = cfg.setup().entry(first.hashes[str(paths[0])])
+    entry.write_bytes(entry.read_bytes()[:100])  # cut short, as by a full disk
+    with pytest.warns(UserWarning, match="cache entry .* is damaged"):
+        again = cfg.setup().run(paths)
+    assert again.computed == [str(paths[0])] and again.cached == [str(paths[1])]
+    np.testing.assert_array_equal(again.load(paths[0]).embeddings, first.load(paths[0]).embeddings)
+
+
+def test_16_bit_greyscale_images_keep_their_pixels(tmp_path):
+    """Pillow's convert("RGB") clips 16-bit grey to 255 (a white image); the top 8 bits stay."""
+    from lang_splat_vdb.semantics2d import read_image
+
+    grey = (np.arange(48 * 64).reshape(48, 64) * 21).astype(np.uint16)
+    Image.fromarray(grey).save(tmp_path / "g16.png")
+    img = read_image(tmp_path / "g16.png")
+    assert img.shape == (48, 64, 3) and img.dtype == np.uint8
+    np.testing.assert_array_equal(img[..., 0], grey >> 8)
+    assert (img[..., 0] == img[..., 2]).all()
+
+
 def test_image_without_masks_is_recorded_not_an_error(tmp_path):
     paths = write_images(tmp_path / "images", 1)
     cfg = config(tmp_path / "cache")
