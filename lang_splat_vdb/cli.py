@@ -351,7 +351,7 @@ def main_export(args: argparse.Namespace) -> int:
 def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", type=Path, help="a mapped run folder")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--port", type=_port, default=8000)
     parser.add_argument("--api-key", default=None,
                         help="require this key in the X-API-Key header (default: $LSVDB_API_KEY, else none)")
     parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
@@ -363,6 +363,17 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--localize-processes", type=int, default=None,
                         help="processes that cluster matches into objects while the service is busy (default: "
                              "$LSVDB_SERVE_LOCALIZE_PROCESSES, else one per core; 0: always in the request threads)")
+
+
+def _port(text: str) -> int:
+    """argparse type: a TCP port (0: any free one)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port: give 0..65535")
+    return port
 
 
 def main_serve(args: argparse.Namespace) -> int:
@@ -386,7 +397,7 @@ def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", type=Path, help="config.yml of a nerfstudio run (ns-train langsplat-vdb or splatfacto)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address the viewer binds (default 127.0.0.1: this machine only; 0.0.0.0 opens it to the network)")
-    parser.add_argument("--port", type=int, default=7007)
+    parser.add_argument("--port", type=_port, default=7007)
 
 
 def main_view(args: argparse.Namespace) -> int:
@@ -452,6 +463,9 @@ def main(argv: list[str] | None = None) -> int:
         return handler(args)
     except ValueError as e:  # our errors say what was wrong and what to do: no traceback
         print(f"lsvdb {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a path that cannot be written or read: the system's reason names it
+        print(f"lsvdb {args.command}: error: {e} (check the path and its permissions)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -206,10 +206,18 @@ def _check_levels(levels: Sequence[str]) -> Tuple[str, ...]:
 
 
 def resolve_device(device: str) -> torch.device:
-    """'auto' -> cuda when available, else cpu; anything else as torch names it."""
+    """'auto' -> cuda when available, else cpu; anything else as torch names it. ValueError
+    for a name torch does not know and for CUDA on a machine without it."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device {device!r} is not a torch device: give auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: CUDA is not available on this machine (no GPU or driver); "
+                         "give cpu or auto") from None
+    return dev
 
 
 def file_fingerprint(path: Path) -> str:

@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 import re
 import threading
+import unicodedata
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -150,6 +151,9 @@ def parse_query(text: str, max_chars: int = MAX_QUERY_CHARS) -> list[QueryPart]:
     """
     if not isinstance(text, str):
         raise ValueError(f"query text must be a string, got {type(text).__name__}")
+    # Control and format characters (NUL, escape sequences, zero-width spaces, BOMs) are
+    # taken as spaces: nothing invisible counts as text, and none reaches a terminal.
+    text = "".join(" " if unicodedata.category(c) in ("Cc", "Cf") else c for c in text)
     if len(text) > max_chars:
         raise ValueError(
             f"query text is {len(text)} characters; at most {max_chars} are accepted (CLIP reads only its first "

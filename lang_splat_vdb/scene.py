@@ -288,7 +288,8 @@ class Scene:
         """
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
-            raise RunError(f"run folder {run_dir} does not exist; give the folder `lsvdb embed` wrote (--out)")
+            what = "is a file, not a folder" if run_dir.exists() else "does not exist"
+            raise RunError(f"run folder {run_dir} {what}; give the folder `lsvdb embed` wrote (--out)")
         if (run_dir / RUN_FILE).is_file():
             info = read_run_info(run_dir)
         elif (run_dir / "config.yml").is_file():
@@ -475,8 +476,11 @@ def read_run_info(run_dir: PathLike) -> dict:
         info = json.loads(path.read_text())
     except FileNotFoundError:
         raise RunError(f"{path} does not exist; is {run_dir} a run folder written by `lsvdb embed`?") from None
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RunError(f"{path} is unreadable ({e}); embed the run again") from e
+    if not isinstance(info, dict):
+        raise RunError(f"{path} is not a lang-splat-vdb run file (a JSON {type(info).__name__}, not an object); "
+                       "embed the run again")
     if info.get("format") != RUN_FORMAT:
         raise RunError(f"{path} is not a lang-splat-vdb run file (format {info.get('format')!r})")
     if int(info.get("version", 0)) > RUN_VERSION:
@@ -544,7 +548,13 @@ def _open_run_store(run_dir: Path, info: dict, store_config, read_only: Optional
         return ReadOnlyIvfStore(store_config.path, prov)
     if edge:
         # Refuse an unfinished store before taking its lock, so that `lsvdb embed` keeps it.
-        manifest = json.loads((Path(store_config.path) / "manifest.json").read_text())
+        manifest_path = Path(store_config.path) / "manifest.json"
+        try:
+            manifest = json.loads(manifest_path.read_text())
+            if not isinstance(manifest, dict):
+                raise ValueError(f"a JSON {type(manifest).__name__}, not an object")
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise StoreError(f"{manifest_path} is unreadable ({e}): the store is damaged; embed the run again") from None
         _check_population(manifest.get("population"), store_config.path)
         store_config = _with_engine_of(store_config, manifest)
     try:

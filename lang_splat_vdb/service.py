@@ -57,7 +57,7 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import APIKeyHeader
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lang_splat_vdb.export import object_gaussians, ply_bytes
@@ -69,8 +69,12 @@ _QUERY_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
 class QueryRequest(BaseModel):
+    # A misspelt field ("treshold") is refused, not ignored, and no value is coerced into
+    # another type (true is not a threshold, "10" is not a limit).
+    model_config = ConfigDict(extra="forbid", strict=True)
+
     text: str = Field(..., max_length=MAX_QUERY_CHARS, description="what to find: 'bear', 'mug; kettle', 'chair but not the table'")
-    threshold: Optional[float] = Field(None, ge=-1.0, le=1.0, description="cosine in [-1, 1] (cosine mode) or relevancy in [0, 1]; none: the run's default")
+    threshold: Optional[float] = Field(None, ge=-1.0, le=1.0, allow_inf_nan=False, description="cosine in [-1, 1] (cosine mode) or relevancy in [0, 1]; none: the run's default")
     limit: Optional[int] = Field(None, ge=1, description="at most this many Gaussians per phrase (the best); none: all above the threshold")
     mode: Literal["cosine", "relevancy"] = "cosine"
     frame: Literal["capture", "training"] = "capture"

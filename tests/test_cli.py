@@ -86,10 +86,19 @@ def test_errors_are_one_line_with_what_to_do(mapped, capsys, tmp_path):
         (["embed", "--ply", root / "data" / "scene.ply", "--data", root / "data", "--out", tmp_path / "r"],
          "--sam-checkpoint"),
         (["embed", "--ply", root / "data" / "scene.ply", "--data", tmp_path, "--out", tmp_path / "r"], "transforms.json"),
+        (["export", root / "run", "cat", "--out", tmp_path], "Is a directory"),  # an existing folder
+        (["export", root / "run", "cat", "--out", root / "data" / "scene.ply" / "x.ply"], "check the path"),
+        (["query", root / "data" / "scene.ply", "cat"], "is a file, not a folder"),
+        (["query", tmp_path / "listed", "cat"], "not an object"),
     ]
+    (tmp_path / "listed").mkdir()
+    (tmp_path / "listed" / "lsvdb_run.json").write_text("[1, 2]")
     for argv, words in cases:
         rc, out, err = lsvdb(capsys, *argv)
         assert rc == 2 and words in err and "Traceback" not in err, (argv, err)
+    with pytest.raises(SystemExit) as e:  # argparse's own usage error
+        lsvdb(capsys, "serve", root / "run", "--port", "99999")
+    assert e.value.code == 2 and "is not a port" in capsys.readouterr().err
 
 
 def test_demo_and_synth_still_work(tmp_path, capsys):

@@ -440,3 +440,14 @@ def test_points_per_batch_default_follows_the_device(monkeypatch):
     for gib, want in ((80, 1024), (141, 1024), (40, 256), (24, 256)):
         monkeypatch.setattr(torch.cuda, "get_device_properties", lambda d, gib=gib: SimpleNamespace(total_memory=gib * 2**30))
         assert default_points_per_batch(torch.device("cuda", 0)) == want, gib
+
+
+def test_device_names_torch_does_not_know_are_refused_with_the_choices():
+    from lang_splat_vdb.masks import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="'bogus' is not a torch device: give auto, cpu, cuda"):
+        resolve_device("bogus")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda")

@@ -107,9 +107,12 @@ def test_parse_query_splits_positives_and_exclusions():
     ]
     # "but" inside a word or without "not" is part of the phrase
     assert parse_query("butter knife") == [QueryPart("butter knife")]
+    # control and format characters are spaces: no escape sequence reaches a terminal
+    assert parse_query("cat\x1b[2J;\u200bmug\ufeff") == [QueryPart("cat [2J"), QueryPart("mug")]
 
 
-@pytest.mark.parametrize("text", ["", "   ", ";", " ; ;", "x" * 10_000, "but not the table", 5, None])
+@pytest.mark.parametrize("text", ["", "   ", ";", " ; ;", "x" * 10_000, "but not the table", 5, None,
+                                  "\u0000", "\u200b\u200b ; \ufeff"])
 def test_parse_query_refuses_bad_text_with_a_message(text):
     with pytest.raises(ValueError) as err:
         parse_query(text)

@@ -106,6 +106,12 @@ def test_query_then_download_the_object(client, run):
         ({"text": "cat", "frame": "camera"}, 422, "frame"),
         ({"text": ";;;"}, 400, "no phrase"),
         ({"text": "but not the table"}, 400, "nothing to look for"),
+        ({"text": "\u200b\u200b ; \ufeff"}, 400, "no phrase"),  # nothing visible
+        ({"text": "\u0000"}, 400, "empty"),
+        ({"text": "cat", "treshold": -1.0}, 422, "treshold"),  # misspelt: refused, not ignored
+        ({"text": "cat", "threshold": True}, 422, "threshold"),
+        ({"text": "cat", "limit": "10"}, 422, "limit"),
+        ({"text": "cat", "members": "yes"}, 422, "members"),
     ],
 )
 def test_bad_requests_get_a_json_error_not_a_stack_trace(client, body, status, words):
