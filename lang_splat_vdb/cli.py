@@ -386,10 +386,11 @@ def main_serve(args: argparse.Namespace) -> int:
     if args.host not in ("127.0.0.1", "localhost", "::1") and key is None:
         print(f"warning: serving on {args.host} without an API key: anyone who can reach this port can query the "
               f"scene and download its Gaussians (--api-key)", file=sys.stderr)
-    print(f"serving {args.run} on http://{args.host}:{args.port} (schema: /docs)", file=sys.stderr)
     serve(args.run, host=args.host, port=args.port, api_key=key, log_level=args.log_level,
           batch_searches=False if args.no_batch else None, workers=args.workers,
-          localize_processes=args.localize_processes)
+          localize_processes=args.localize_processes,
+          on_ready=lambda: print(f"serving {args.run} on http://{args.host}:{args.port} (schema: /docs)",
+                                 file=sys.stderr))
     return 0
 
 

@@ -49,7 +49,7 @@ import threading
 import uuid
 from collections import OrderedDict
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Callable, Literal, Optional
 
 import numpy as np
 
@@ -65,7 +65,7 @@ from lang_splat_vdb.query import MAX_QUERY_CHARS
 from lang_splat_vdb.scene import Answer, Scene
 
 API_KEY_HEADER = "X-API-Key"
-_QUERY_ID = re.compile(r"^[0-9a-f]{32}$")
+_QUERY_ID = re.compile(r"[0-9a-f]{32}")  # fullmatch: "$" would let a trailing newline through
 
 
 class QueryRequest(BaseModel):
@@ -463,8 +463,9 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
     @app.get("/objects/{query_id}/{index}.ply", responses={200: {"content": {"application/octet-stream": {}}}, **errors},
              dependencies=[Depends(check_key)], response_class=Response)
     def object_ply(query_id: str, index: int, frame: Literal["capture", "training", "model"] = "capture") -> Response:
-        if not _QUERY_ID.match(query_id):
-            raise _Error(404, f"no query {query_id!r}: query ids are the 32 hex digits that POST /query returns")
+        if not _QUERY_ID.fullmatch(query_id):
+            shown = query_id if len(query_id) <= 40 else query_id[:40] + "..."
+            raise _Error(404, f"no query {shown!r}: query ids are the 32 hex digits that POST /query returns")
         with lock:
             entry = answers.get(query_id)
         answer = entry[1] if entry is not None else None
@@ -477,8 +478,8 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
             raise _Error(404, f"no query {query_id}: unknown, or forgotten (the service keeps the last {keep_answers}); "
                               f"POST /query again")
         if not 0 <= index < len(answer.objects):
-            raise _Error(404, f"query {query_id} has {len(answer.objects)} objects (indices 0..{len(answer.objects) - 1}); "
-                              f"no object {index}")
+            which = f"indices 0..{len(answer.objects) - 1}" if answer.objects else "it found nothing"
+            raise _Error(404, f"query {query_id} has {len(answer.objects)} objects ({which}); no object {index}")
         try:
             data = ply_bytes(object_gaussians(scene, answer.objects[index], frame))
         except ValueError as e:
@@ -527,8 +528,11 @@ class _Error(Exception):
 
 def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[str] = None,
           log_level: str = "info", batch_searches: Optional[bool] = None, workers: int = 1,
-          localize_processes: Optional[int] = None) -> None:
+          localize_processes: Optional[int] = None, on_ready: Optional[Callable[[], None]] = None) -> None:
     """Load the run and serve it until interrupted.
+
+    on_ready: called once the run has opened and the settings are checked, just before the
+    server starts (e.g. to say where it listens only when it will).
 
     workers: 1 (default) serves from this process, which owns the store; N > 1 starts N
     processes (`worker_app`), each reading the store read-only.
@@ -558,6 +562,8 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[
         shared = Path(tempfile.mkdtemp(prefix="lsvdb-serve-queries-"))
         os.environ[_WORKER_ENV] = json.dumps({"run": str(run_dir), "api_key": api_key, "batch": batch_searches,
                                               "shared": str(shared)})
+        if on_ready:
+            on_ready()
         try:
             uvicorn.run("lang_splat_vdb.service:worker_app", factory=True, host=host, port=port,
                         log_level=log_level, workers=workers)
@@ -568,6 +574,8 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8000, api_key: Optional[
     try:
         scene.warm_up()
         app = create_app(scene, api_key=api_key, batch_searches=batch_searches, localize_processes=localize_processes)
+        if on_ready:
+            on_ready()
         uvicorn.run(app, host=host, port=port, log_level=log_level, workers=1)
     finally:
         scene.close()

@@ -130,6 +130,8 @@ def test_unknown_or_malicious_object_urls_are_404(client):
     for url, words in [
         ("/objects/not-an-id/0.ply", "32 hex"),
         ("/objects/" + "0" * 32 + "/0.ply", "unknown"),
+        (f"/objects/{qid}%0A/0.ply", "32 hex"),  # a trailing newline is no id
+        ("/objects/" + "a" * 5000 + "/0.ply", "aaa...'"),  # a long one is not echoed whole
         (f"/objects/{qid}/99.ply", "no object 99"),
         ("/objects/..%2F..%2F..%2Fetc%2Fpasswd/0.ply", "no such endpoint"),
         ("/objects/../../etc/passwd", "no such endpoint"),
@@ -190,6 +192,7 @@ def test_an_unknown_run_or_one_still_being_embedded_is_refused_with_what_to_do(r
             rc = main(["serve", str(folder), "--port", str(_free_port())])
         err = capsys.readouterr().err
         assert rc == 2 and words in err and "Traceback" not in err, (folder, err)
+        assert "serving" not in err  # said only when it will
 
 
 def test_concurrent_requests_share_store_searches_and_get_their_own_answers(run):
