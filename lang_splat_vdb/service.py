@@ -385,10 +385,11 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
                 if by_request.get(old_key) == old:
                     del by_request[old_key]
 
+    def key_ok(key: Optional[str]) -> bool:
+        return api_key is None or (key is not None and secrets.compare_digest(key.encode(), api_key.encode()))
+
     def check_key(key: Optional[str] = Depends(header)) -> None:
-        if api_key is None:
-            return
-        if key is None or not secrets.compare_digest(key.encode(), api_key.encode()):
+        if not key_ok(key):
             raise _Error(401, f"missing or wrong API key: send the header {API_KEY_HEADER}")
 
     @app.exception_handler(_Error)
@@ -397,6 +398,9 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
 
     @app.exception_handler(RequestValidationError)
     async def _on_invalid(request: Request, exc: RequestValidationError):
+        # FastAPI checks the body before the key: a stranger learns nothing of the schema
+        if not key_ok(request.headers.get(API_KEY_HEADER)):
+            return JSONResponse({"error": f"missing or wrong API key: send the header {API_KEY_HEADER}"}, status_code=401)
         msgs = []
         for e in exc.errors():
             if e.get("type") == "json_invalid":

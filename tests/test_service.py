@@ -165,6 +165,11 @@ def test_api_key_is_required_when_set(run):
         url = r.json()["objects"][0]["ply_url"]
         assert c.get(url).status_code == 401
         assert c.get(url, headers={"X-API-Key": KEY}).status_code == 200
+        bad_body = {"content": b"{not json", "headers": {"content-type": "application/json"}}
+        assert c.post("/query", **bad_body).status_code == 401  # the key first, then the body
+        bad_body["headers"]["X-API-Key"] = KEY
+        assert c.post("/query", **bad_body).status_code == 422
+        assert c.get(url.rsplit("/", 1)[0] + "/zero.ply").status_code == 401  # a bad index: the key first too
 
 
 def test_an_unknown_run_or_one_still_being_embedded_is_refused_with_what_to_do(run, tmp_path, capsys):
