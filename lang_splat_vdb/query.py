@@ -151,14 +151,15 @@ def parse_query(text: str, max_chars: int = MAX_QUERY_CHARS) -> list[QueryPart]:
     """
     if not isinstance(text, str):
         raise ValueError(f"query text must be a string, got {type(text).__name__}")
-    # Control and format characters (NUL, escape sequences, zero-width spaces, BOMs) are
-    # taken as spaces: nothing invisible counts as text, and none reaches a terminal.
-    text = "".join(" " if unicodedata.category(c) in ("Cc", "Cf") else c for c in text)
     if len(text) > max_chars:
         raise ValueError(
             f"query text is {len(text)} characters; at most {max_chars} are accepted (CLIP reads only its first "
             f"~77 tokens, a few hundred characters). Ask for one thing at a time, or several separated by ';'."
         )
+    # Control and format characters (NUL, escape sequences, zero-width spaces, BOMs) are
+    # taken as spaces: nothing invisible counts as text, and none reaches a terminal. (After
+    # the length check: a 5 MB text is refused without a pass over its characters.)
+    text = "".join(" " if unicodedata.category(c) in ("Cc", "Cf") else c for c in text)
     if not text.strip():
         raise ValueError("query text is empty; give what to look for, e.g. 'bear' or 'mug; kettle'")
     parts, seen = [], set()

@@ -524,7 +524,7 @@ def _load_gaussians(run_dir: Path, info: dict):
 
 
 def _open_run_store(run_dir: Path, info: dict, store_config, read_only: Optional[bool]):
-    from lang_splat_vdb.store import Provenance, StoreConfig, StoreError, open_store
+    from lang_splat_vdb.store import Provenance, StoreConfig, StoreError, open_store, read_manifest
 
     prov = Provenance(**info["provenance"])
     if store_config is None:
@@ -548,13 +548,7 @@ def _open_run_store(run_dir: Path, info: dict, store_config, read_only: Optional
         return ReadOnlyIvfStore(store_config.path, prov)
     if edge:
         # Refuse an unfinished store before taking its lock, so that `lsvdb embed` keeps it.
-        manifest_path = Path(store_config.path) / "manifest.json"
-        try:
-            manifest = json.loads(manifest_path.read_text())
-            if not isinstance(manifest, dict):
-                raise ValueError(f"a JSON {type(manifest).__name__}, not an object")
-        except (OSError, UnicodeDecodeError, ValueError) as e:
-            raise StoreError(f"{manifest_path} is unreadable ({e}): the store is damaged; embed the run again") from None
+        manifest = read_manifest(store_config.path)
         _check_population(manifest.get("population"), store_config.path)
         store_config = _with_engine_of(store_config, manifest)
     try:
@@ -733,7 +727,6 @@ def embed_ply(
     cameras = _fit_to_images(cameras, images)
     cameras_model = cameras_in_frame(cameras, np.linalg.inv(m2c))
     out.mkdir(parents=True, exist_ok=True)
-    _check_run_not_served(out, config)
     scene_rec = {"kind": "ply", "path": "scene.ply" if copy_ply else str(ply.resolve())}
     sha = _file_sha256(ply)
     scene_rec.update(n_gaussians=gaussians.n, sha256=sha)
@@ -785,7 +778,6 @@ def embed_nerfstudio(
     dataset = dataset_of(rec.config, data)
     out = Path(out) if out is not None else rec.run_dir
     out.mkdir(parents=True, exist_ok=True)
-    _check_run_not_served(out, config)
     try:
         cfg_rel = os.path.relpath(rec.config_path.resolve(), out.resolve())
     except ValueError:  # another drive
@@ -852,17 +844,6 @@ def _fit_to_images(cameras, images: Sequence[Path]):
     Ks[:, 1, :] *= h / cameras.height
     return Cameras(viewmats=cameras.viewmats, Ks=Ks, width=w, height=h, image_names=list(cameras.image_names),
                    distortion=cameras.distortion)
-
-
-def _check_run_not_served(out: Path, config: "EmbedConfig") -> None:
-    """Refuse when a process has the run's own store open (a running `lsvdb serve` or viewer)."""
-    store = config.store
-    if store is None or (store.backend == "edge" and store.path is None):
-        from lang_splat_vdb.store import StoreConfig
-
-        path = out / "store"
-        if (path / "manifest.json").is_file():
-            _check_not_in_use(StoreConfig(path=path) if store is None else dataclasses.replace(store, path=path))
 
 
 def _link_scene(ply: Path, out: Path) -> None:

@@ -385,12 +385,14 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
                 if by_request.get(old_key) == old:
                     del by_request[old_key]
 
+    unauthorized = f"missing or wrong API key: send the header {API_KEY_HEADER}"
+
     def key_ok(key: Optional[str]) -> bool:
         return api_key is None or (key is not None and secrets.compare_digest(key.encode(), api_key.encode()))
 
     def check_key(key: Optional[str] = Depends(header)) -> None:
         if not key_ok(key):
-            raise _Error(401, f"missing or wrong API key: send the header {API_KEY_HEADER}")
+            raise _Error(401, unauthorized)
 
     @app.exception_handler(_Error)
     async def _on_error(request: Request, exc: _Error):
@@ -400,7 +402,7 @@ def create_app(scene: Scene, api_key: Optional[str] = None, keep_answers: int = 
     async def _on_invalid(request: Request, exc: RequestValidationError):
         # FastAPI checks the body before the key: a stranger learns nothing of the schema
         if not key_ok(request.headers.get(API_KEY_HEADER)):
-            return JSONResponse({"error": f"missing or wrong API key: send the header {API_KEY_HEADER}"}, status_code=401)
+            return JSONResponse({"error": unauthorized}, status_code=401)
         msgs = []
         for e in exc.errors():
             if e.get("type") == "json_invalid":

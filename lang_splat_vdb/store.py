@@ -431,6 +431,20 @@ def _per_query(value, n: int, name: str):
     return value
 
 
+def read_manifest(root: Path) -> dict:
+    """A store's manifest.json as a dict; StoreError naming the file if it cannot be read or
+    is not a JSON object (the store is then damaged)."""
+    path = Path(root) / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+        if not isinstance(manifest, dict):
+            raise ValueError(f"a JSON {type(manifest).__name__}, not an object")
+    except (OSError, UnicodeDecodeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
+        raise StoreError(f"{path} is unreadable ({e}): the store is damaged; delete {Path(root)} and populate it "
+                         "again (for a run: embed it again)") from None
+    return manifest
+
+
 def _write_json_atomic(path: Path, obj: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
@@ -1306,11 +1320,7 @@ class EdgeStore:
     def _open(self) -> None:
         provenance = self.provenance
         if self.manifest_path.exists():
-            try:
-                self.manifest = json.loads(self.manifest_path.read_text())
-            except (OSError, json.JSONDecodeError) as e:
-                raise StoreError(f"{self.manifest_path} is unreadable ({e}): the store is damaged; delete {self.root} "
-                                 f"and populate it again") from e
+            self.manifest = read_manifest(self.root)
             if self.manifest.get("format") != FORMAT:
                 raise StoreError(f"{self.root} is not a lang-splat-vdb store (format {self.manifest.get('format')!r})")
             _check_provenance(self.manifest["provenance"], provenance, str(self.root))
@@ -1920,11 +1930,7 @@ class ReadOnlyEdgeStore:
     def __init__(self, path, provenance: Provenance):
         self.root = Path(path)
         self.provenance = provenance
-        man_path = self.root / "manifest.json"
-        try:
-            manifest = json.loads(man_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise StoreError(f"cannot read {man_path} ({e}); is {self.root} a store?") from e
+        manifest = read_manifest(self.root)
         if manifest.get("format") != FORMAT:
             raise StoreError(f"{self.root} is not a lang-splat-vdb store (format {manifest.get('format')!r})")
         _check_provenance(manifest.get("provenance") or {}, provenance, str(self.root))
