@@ -134,15 +134,18 @@ def add_embed_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataparser-transforms", type=Path, default=None,
                         help="a nerfstudio run's dataparser_transforms.json (needed for --ply-frame training)")
     parser.add_argument("--step", type=int, default=None, help="CONFIG.yml: checkpoint step (default: latest)")
+    parser.add_argument("--settings", type=Path, default=None,
+                        help="a YAML settings file (see configs/, e.g. configs/langsplat_fast_gpu.yaml); the flags "
+                             "below change it. For CONFIG.yml it replaces the run's own settings")
     parser.add_argument("--semantics", default="masks", choices=["masks", "oracle"],
                         help="masks: masks + CLIP (default); oracle: a synthetic scene's ground-truth masks")
     parser.add_argument("--masks", default=None, choices=["sam", "felzenszwalb"],
                         help="mask generator: sam (default; needs --sam-checkpoint) or felzenszwalb (no weights). "
-                             "For a langsplat-vdb CONFIG.yml, flags left out take the run's own settings")
+                             "Flags left out take the settings file's or the langsplat-vdb run's own settings")
     parser.add_argument("--sam-checkpoint", type=Path, default=None, help="SAM checkpoint, e.g. sam_vit_h_4b8939.pth")
-    parser.add_argument("--sam-model", default="vit_h", choices=["vit_h", "vit_l", "vit_b"])
-    parser.add_argument("--mask-levels", default="default",
-                        help="comma-separated mask levels: default, whole, part, subpart")
+    parser.add_argument("--sam-model", default=None, choices=["vit_h", "vit_l", "vit_b"], help="SAM backbone (default vit_h)")
+    parser.add_argument("--mask-levels", default=None,
+                        help="comma-separated mask levels: default, whole, part, subpart (default: default)")
     parser.add_argument("--level", type=int, default=None, help="index of the level to lift into the store (default 0)")
     parser.add_argument("--encoder-model", default=None, help="open_clip model name (default ViT-B-16)")
     parser.add_argument("--encoder-pretrained", default=None,
@@ -155,12 +158,13 @@ def add_embed_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold", type=float, default=None, help="default cosine threshold to record in the run")
     parser.add_argument("--store-url", default=None, help="a Qdrant server (http://host:6333) instead of the embedded store")
     parser.add_argument("--store-collection", default="gaussians", help="collection name on the Qdrant server")
-    parser.add_argument("--device", default="auto", help="torch device (auto: cuda if available)")
+    parser.add_argument("--device", default=None, help="torch device (default auto: cuda if available)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def embed_config_from_args(args: argparse.Namespace, base=None):
-    """EmbedConfig from the flags given, on top of `base` (a run's own settings) or defaults."""
+    """EmbedConfig from the flags given, on top of `base` (a settings file's or a run's own
+    settings) or the defaults: a flag left out changes nothing of the base."""
     import dataclasses
     import os
 
@@ -169,25 +173,31 @@ def embed_config_from_args(args: argparse.Namespace, base=None):
 
     cfg = dataclasses.replace(base) if base is not None else EmbedConfig()
     cfg.semantics = args.semantics
-    cfg.device = args.device
+    if args.device is not None:
+        cfg.device = args.device
     cfg.progress = not args.quiet
     if args.semantics == "masks":
         from lang_splat_vdb.encode import OpenCLIPEncoderConfig, tiny_clip_config
         from lang_splat_vdb.masks import FelzenszwalbMasksConfig, SAMMasksConfig
 
-        levels = tuple(v.strip() for v in args.mask_levels.split(",") if v.strip())
-        if args.masks == "felzenszwalb":
-            cfg.masks = FelzenszwalbMasksConfig(levels=levels)
-        elif args.masks == "sam" or args.sam_checkpoint is not None or cfg.masks is None:
-            cfg.masks = SAMMasksConfig(model_type=args.sam_model, checkpoint=args.sam_checkpoint, levels=levels,
-                                       device=args.device)
+        levels = None if args.mask_levels is None else tuple(v.strip() for v in args.mask_levels.split(",") if v.strip())
+        kind = {"sam": SAMMasksConfig, "felzenszwalb": FelzenszwalbMasksConfig}.get(args.masks)
+        if args.sam_checkpoint is not None or args.sam_model is not None:
+            kind = SAMMasksConfig
+        if cfg.masks is None or (kind is not None and not isinstance(cfg.masks, kind)):
+            cfg.masks = (kind or SAMMasksConfig)()
+        if isinstance(cfg.masks, SAMMasksConfig):
+            cfg.masks = dataclasses.replace(cfg.masks, checkpoint=args.sam_checkpoint or cfg.masks.checkpoint,
+                                            model_type=args.sam_model or cfg.masks.model_type,
+                                            device=args.device or cfg.masks.device)
+        if levels is not None:
+            cfg.masks = dataclasses.replace(cfg.masks, levels=levels)
         if args.tiny:
-            cfg.encoder = tiny_clip_config(device=args.device)
+            cfg.encoder = tiny_clip_config()
         elif args.encoder_model or args.encoder_pretrained or cfg.encoder is None:
             cfg.encoder = OpenCLIPEncoderConfig(model_name=args.encoder_model or "ViT-B-16",
-                                                pretrained=args.encoder_pretrained or "laion2b_s34b_b88k",
-                                                device=args.device)
-        else:
+                                                pretrained=args.encoder_pretrained or "laion2b_s34b_b88k")
+        if args.device is not None:
             cfg.encoder = dataclasses.replace(cfg.encoder, device=args.device)
     if args.k is not None:
         cfg.contributors_k = args.k
@@ -206,6 +216,7 @@ def embed_config_from_args(args: argparse.Namespace, base=None):
 def main_embed(args: argparse.Namespace) -> int:
     """Map a scene into a run folder: masks -> CLIP -> contributors + lift -> store."""
     from lang_splat_vdb.scene import embed_nerfstudio, embed_ply, read_run_info
+    from lang_splat_vdb.settings import load_embed_config
 
     if (args.config is None) == (args.ply is None):
         raise ValueError("give either a nerfstudio CONFIG.yml or --ply scene.ply --data DATASET (not both)")
@@ -213,13 +224,14 @@ def main_embed(args: argparse.Namespace) -> int:
     if args.ply is not None:
         if args.data is None or args.out is None:
             raise ValueError("--ply needs --data DATASET (its images and poses) and --out RUN (the run folder to write)")
-        run = embed_ply(args.ply, args.data, args.out, embed_config_from_args(args), ply_frame=args.ply_frame,
+        base = load_embed_config(args.settings) if args.settings is not None else None
+        run = embed_ply(args.ply, args.data, args.out, embed_config_from_args(args, base), ply_frame=args.ply_frame,
                         dataparser_transforms=args.dataparser_transforms)
     else:
         from lang_splat_vdb.reconstruct import read_config
         from lang_splat_vdb.scene import embed_config_of_run
 
-        base = embed_config_of_run(read_config(args.config)[0])
+        base = load_embed_config(args.settings) if args.settings is not None else embed_config_of_run(read_config(args.config)[0])
         run = embed_nerfstudio(args.config, args.out, embed_config_from_args(args, base), data=args.data, step=args.step)
     info = read_run_info(run)
     n = info["scene"].get("n_gaussians")
