@@ -58,6 +58,15 @@ RESULTS = ROOT / "bench" / "results"
 PHRASE = "query {}"
 
 
+def cpu_name() -> str:
+    """The CPU's model name: timings of different sessions compare only on the same one."""
+    try:
+        return next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
 def pct(values, q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if len(values) else float("nan")
 
@@ -794,8 +803,8 @@ def main(argv=None) -> dict:
     skip = set(filter(None, args.skip.split(",")))
     result = {
         "command": " ".join([os.path.relpath(sys.executable, ROOT), *sys.argv]) if argv is None else str(argv),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-                    "numpy": np.__version__},
+        "machine": {"cpus": os.cpu_count(), "cpu": cpu_name(), "python": platform.python_version(),
+                    "torch": torch.__version__, "numpy": np.__version__},
         "threads": args.threads, "matches_target": args.matches,
         "load_avg_start": list(os.getloadavg()),
         "builds": {}, "in_process": [], "http": [],

@@ -806,16 +806,20 @@ def _torch_threads(n: int):
             torch.set_num_threads(old)
 
 
-_POOL = None
+_POOLS: dict = {}
 
 
-def _pool():
-    global _POOL
-    if _POOL is None:
+def _pool(kind: str = "rows"):
+    """Worker threads of the IVF search (torch and numpy release the GIL in its products):
+    "rows" score slices of one product, "queries" take one query each of a shared search.
+    Two pools, so that a query's thread can wait on its rows' slices without taking the
+    threads they need."""
+    if kind not in _POOLS:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="ivf-search")
-    return _POOL
+        _POOLS[kind] = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
+                                          thread_name_prefix=f"ivf-{kind}")
+    return _POOLS[kind]
 
 
 _GATHER_BUFFERS: dict = {}
@@ -978,18 +982,27 @@ class IvfIndex:
         import torch
 
         # Cluster bounds from bfloat16 centroids (output error < 2e-3, hence the slack);
-        # exact float32 mean scores only for the clusters that pass.
-        # One query goes in twice: a one-column product takes a slower kernel than two
-        # columns on this CPU (2.3-2.6 against 1.6 ms for 31k centroids, one thread, where
-        # splitting it over two threads took 2.8 ms and both cores).
+        # exact float32 mean scores only for the clusters that pass. The product's layout
+        # matters on a CPU without bfloat16 instructions (this one, 3,130 centroids, one
+        # thread): a matrix-vector product for one query 0.63 ms; for several, queries as
+        # the rows of the left side, 5.1 ms for 8 against 11.4 as the right side's columns.
         m = Q.shape[0]
-        Qb = torch.from_numpy(Q if m > 1 else np.repeat(Q, 2, axis=0)).to(torch.bfloat16).T.contiguous()
-        cs_b = (self.centroids_b @ Qb).float().numpy()[:, :m]  # [K, M]
+        Qb = torch.from_numpy(Q).to(torch.bfloat16)  # [M, D]
+        cs_b = (torch.mv(self.centroids_b, Qb[0])[:, None] if m == 1 else (Qb @ self.centroids_b.T).T).float().numpy()
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
         # Threshold queries whose candidates cover much of the index are scored by one scan
-        # of every row for all of them: a pass costs about the same for 1 or 8 queries.
-        found = {j: self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True)
-                 for j in range(Q.shape[0]) if limits[j] is None}
+        # of every row for all of them (one pass over memory; on this CPU the products still
+        # cost per query, 13-14 ms per query and 100k rows, where gathering would cost more).
+        def above(j: int):
+            return self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True)
+
+        threshold_queries = [j for j in range(m) if limits[j] is None]
+        if len(threshold_queries) > 1 and _pool("queries")._max_workers > 1:
+            # each query's candidate rows on a thread of its own: with many cores, a shared
+            # search of 4-8 queries takes about as long as one
+            found = dict(zip(threshold_queries, _pool("queries").map(above, threshold_queries)))
+        else:
+            found = {j: above(j) for j in threshold_queries}
         wide = [j for j, f in found.items() if f is None]
         if wide:
             found.update(zip(wide, self._scan(Q[wide], [float(thresholds[j]) for j in wide], filt)))
@@ -1148,8 +1161,8 @@ class IvfIndex:
         m = Q.shape[0]
         t = np.asarray(thresholds, np.float32)
         cs = (self.centroids @ Q.T).astype(np.float32)  # [K, M] exact mean scores
-        Qb = torch.from_numpy(np.ascontiguousarray(Q.T, np.float32)).to(torch.bfloat16)  # [D, M]
-        q1 = Qb[:, 0].contiguous()
+        Qb = torch.from_numpy(np.ascontiguousarray(Q, np.float32)).to(torch.bfloat16)  # [M, D]
+        q1 = Qb[0]
         filtered = filt is not None and not filt.is_empty()
 
         def part(a: int, b: int):
@@ -1157,8 +1170,10 @@ class IvfIndex:
             for s in range(a, b, self.scan_rows):
                 e = min(s + self.scan_rows, b)
                 block = self.residuals[s:e]
-                # one query: a matrix-vector product (~1.5x faster than a one-column product)
-                rs = (torch.mv(block, q1)[:, None] if m == 1 else block @ Qb).float().numpy()
+                # One query: a matrix-vector product. Several: queries as the rows of the
+                # product's left side; block @ Q^T (queries as columns) took twice as long on
+                # this CPU (no bfloat16 instructions: 30 against 13 ms for 4 queries, 16k rows).
+                rs = (torch.mv(block, q1)[:, None] if m == 1 else (Qb @ block.T).T).float().numpy()
                 sc = rs + cs[self.row_cluster[s:e]]
                 err = _residual_score_err(rs, self.norms[s:e, None])
                 ok = sc >= t - err
