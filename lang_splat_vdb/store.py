@@ -806,20 +806,16 @@ def _torch_threads(n: int):
             torch.set_num_threads(old)
 
 
-_POOLS: dict = {}
+_POOL = None
 
 
-def _pool(kind: str = "rows"):
-    """Worker threads of the IVF search (torch and numpy release the GIL in its products):
-    "rows" score slices of one product, "queries" take one query each of a shared search.
-    Two pools, so that a query's thread can wait on its rows' slices without taking the
-    threads they need."""
-    if kind not in _POOLS:
+def _pool():
+    global _POOL
+    if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOLS[kind] = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
-                                          thread_name_prefix=f"ivf-{kind}")
-    return _POOLS[kind]
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="ivf-search")
+    return _POOL
 
 
 _GATHER_BUFFERS: dict = {}
@@ -848,6 +844,38 @@ def _gather_buffer(rows: int, dim: int):
         yield buf
     finally:
         free.put(buf)
+
+
+_BF16_INSTRUCTIONS = None
+
+
+def _bf16_scores(rows, Qb) -> np.ndarray:
+    """rows [R, D] bfloat16 . queries Qb [M, D] bfloat16 -> [R, M] float32 (float32 sums,
+    bfloat16 outputs), in the layout this CPU computes fastest, one thread, 16k rows of
+    512-d (`bench/bench_bf16_products.py`):
+    - with bfloat16 instructions (avx512_bf16 / amx_bf16; an H200 host's Xeon): the queries
+      as the right side's columns, 0.99 ms for 8 queries against 1.33 as the left side's
+      rows and 7.8 as one matrix-vector product each;
+    - without (this 2-core AMD EPYC): the columns' kernel costs twice the rest (8 queries
+      63 ms, rows 38, matrix-vector products 29; 4 queries 30 / 13 / 14), so the queries go
+      on the left, and one query takes a matrix-vector product.
+    """
+    global _BF16_INSTRUCTIONS
+    import torch
+
+    if _BF16_INSTRUCTIONS is None:
+        try:
+            flags = set(Path("/proc/cpuinfo").read_text().split())
+        except OSError:
+            flags = set()
+        _BF16_INSTRUCTIONS = bool(flags & {"avx512_bf16", "amx_bf16"})
+    if _BF16_INSTRUCTIONS:
+        out = rows @ Qb.T.contiguous()
+    elif Qb.shape[0] == 1:
+        out = torch.mv(rows, Qb[0])[:, None]
+    else:
+        out = (Qb @ rows.T).T
+    return out.float().numpy()
 
 
 def _unit_rows(a: np.ndarray) -> np.ndarray:
@@ -982,27 +1010,15 @@ class IvfIndex:
         import torch
 
         # Cluster bounds from bfloat16 centroids (output error < 2e-3, hence the slack);
-        # exact float32 mean scores only for the clusters that pass. The product's layout
-        # matters on a CPU without bfloat16 instructions (this one, 3,130 centroids, one
-        # thread): a matrix-vector product for one query 0.63 ms; for several, queries as
-        # the rows of the left side, 5.1 ms for 8 against 11.4 as the right side's columns.
+        # exact float32 mean scores only for the clusters that pass.
         m = Q.shape[0]
-        Qb = torch.from_numpy(Q).to(torch.bfloat16)  # [M, D]
-        cs_b = (torch.mv(self.centroids_b, Qb[0])[:, None] if m == 1 else (Qb @ self.centroids_b.T).T).float().numpy()
+        cs_b = _bf16_scores(self.centroids_b, torch.from_numpy(Q).to(torch.bfloat16))  # [K, M]
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
         # Threshold queries whose candidates cover much of the index are scored by one scan
-        # of every row for all of them (one pass over memory; on this CPU the products still
-        # cost per query, 13-14 ms per query and 100k rows, where gathering would cost more).
-        def above(j: int):
-            return self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True)
-
-        threshold_queries = [j for j in range(m) if limits[j] is None]
-        if len(threshold_queries) > 1 and _pool("queries")._max_workers > 1:
-            # each query's candidate rows on a thread of its own: with many cores, a shared
-            # search of 4-8 queries takes about as long as one
-            found = dict(zip(threshold_queries, _pool("queries").map(above, threshold_queries)))
-        else:
-            found = {j: above(j) for j in threshold_queries}
+        # of every row for all of them: one pass over memory (with bfloat16 instructions,
+        # one product for all of them too; without, the products still cost per query).
+        found = {j: self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True)
+                 for j in range(m) if limits[j] is None}
         wide = [j for j, f in found.items() if f is None]
         if wide:
             found.update(zip(wide, self._scan(Q[wide], [float(thresholds[j]) for j in wide], filt)))
@@ -1153,7 +1169,7 @@ class IvfIndex:
 
     def _scan(self, Q: np.ndarray, thresholds, filt):
         """Every row scored for each query, in disk order, `scan_rows` rows per matrix
-        product (queries as its columns; on the worker threads in contiguous slices).
+        product (`_bf16_scores`; on the worker threads in contiguous slices).
         Q [M, D] unit float32, thresholds [M]. Returns per query (rows, scores, error
         bounds) of the rows with score >= t less its error bound, as `_above`."""
         import torch
@@ -1162,7 +1178,6 @@ class IvfIndex:
         t = np.asarray(thresholds, np.float32)
         cs = (self.centroids @ Q.T).astype(np.float32)  # [K, M] exact mean scores
         Qb = torch.from_numpy(np.ascontiguousarray(Q, np.float32)).to(torch.bfloat16)  # [M, D]
-        q1 = Qb[0]
         filtered = filt is not None and not filt.is_empty()
 
         def part(a: int, b: int):
@@ -1170,10 +1185,7 @@ class IvfIndex:
             for s in range(a, b, self.scan_rows):
                 e = min(s + self.scan_rows, b)
                 block = self.residuals[s:e]
-                # One query: a matrix-vector product. Several: queries as the rows of the
-                # product's left side; block @ Q^T (queries as columns) took twice as long on
-                # this CPU (no bfloat16 instructions: 30 against 13 ms for 4 queries, 16k rows).
-                rs = (torch.mv(block, q1)[:, None] if m == 1 else (Qb @ block.T).T).float().numpy()
+                rs = _bf16_scores(block, Qb)
                 sc = rs + cs[self.row_cluster[s:e]]
                 err = _residual_score_err(rs, self.norms[s:e, None])
                 ok = sc >= t - err

@@ -243,12 +243,17 @@ def test_relevancy_on_the_ivf_store_equals_brute_force_over_every_gaussian(ivf_w
     np.testing.assert_allclose(res.scores, rel_f32[res.ids], atol=0.02)
 
 
-def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch):
+@pytest.mark.parametrize("bf16_instructions", [False, True])
+def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, bf16_instructions):
     """A threshold search whose IVF candidates are most of the store reads every row in
     order instead: with the calibrated (statistical) margin too, it finds every Gaussian
     above the threshold. Scanning and gathering agree wherever both are exact, and several
-    queries scanned together get the answers each gets alone."""
+    queries scanned together get the answers each gets alone. In both product layouts
+    (the one for CPUs with bfloat16 instructions and the one for CPUs without)."""
+    from lang_splat_vdb import store as store_module
     from lang_splat_vdb.store import IvfIndex
+
+    monkeypatch.setattr(store_module, "_BF16_INSTRUCTIONS", bf16_instructions)
 
     kind, store, emb, X, concept = ivf_world
     Q = np.stack([concept["mug"], concept["chair"], concept["table"]])
