@@ -53,9 +53,9 @@ def main(argv=None) -> dict:
         Qt = Q.T.contiguous()
         row = {
             "queries": m,
-            "mv_each_ms": median_ms(lambda: [torch.mv(block, Q[j]) for j in range(m)], args.repeats),
-            "queries_as_columns_ms": median_ms(lambda: block @ Qt, args.repeats),
-            "queries_as_rows_ms": median_ms(lambda: Q @ block.T, args.repeats),
+            "mv_each_ms": median_ms(lambda Q=Q: [torch.mv(block, q) for q in Q], args.repeats),
+            "queries_as_columns_ms": median_ms(lambda Qt=Qt: block @ Qt, args.repeats),
+            "queries_as_rows_ms": median_ms(lambda Q=Q: Q @ block.T, args.repeats),
         }
         row["columns_over_rows"] = row["queries_as_columns_ms"] / row["queries_as_rows_ms"]
         out["runs"].append(row)

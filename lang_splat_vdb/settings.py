@@ -35,7 +35,7 @@ class SettingsError(ValueError):
     """A settings file that cannot be read as an EmbedConfig; the message names the file and field."""
 
 
-def load_embed_config(path: Union[str, Path]) -> EmbedConfig:
+def load_embed_config(path: str | Path) -> EmbedConfig:
     """The EmbedConfig a YAML settings file describes (see the module docstring)."""
     import yaml
 
