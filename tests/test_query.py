@@ -292,7 +292,7 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, b
 
 def test_gathered_rows_score_the_same_in_any_block_size_and_in_a_shared_call(ivf_world, monkeypatch):
     """The IVF gathers a query's candidate rows a block at a time, and a call with several
-    queries scores them one query per worker thread: neither changes an answer. Blocks of
+    queries scores them one after another in the same recycled blocks: neither changes an answer. Blocks of
     7 rows and one block for everything give the same Gaussians with the same scores, and
     three queries searched together get what each gets alone."""
     from lang_splat_vdb.store import IvfIndex
