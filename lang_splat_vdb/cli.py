@@ -183,6 +183,8 @@ def embed_config_from_args(args: argparse.Namespace, base=None):
         levels = None if args.mask_levels is None else tuple(v.strip() for v in args.mask_levels.split(",") if v.strip())
         kind = {"sam": SAMMasksConfig, "felzenszwalb": FelzenszwalbMasksConfig}.get(args.masks)
         if args.sam_checkpoint is not None or args.sam_model is not None:
+            if args.masks == "felzenszwalb":
+                raise ValueError("--masks felzenszwalb takes no --sam-checkpoint or --sam-model: drop one or the other")
             kind = SAMMasksConfig
         if cfg.masks is None or (kind is not None and not isinstance(cfg.masks, kind)):
             cfg.masks = (kind or SAMMasksConfig)()

@@ -74,6 +74,8 @@ def test_flags_change_only_what_they_name():
     # a flag that picks another generator replaces the file's
     cfg = embed_config_from_args(embed_args("--masks", "felzenszwalb"), load_embed_config(fast))
     assert cfg.masks == FelzenszwalbMasksConfig()
+    with pytest.raises(ValueError, match="felzenszwalb takes no --sam-checkpoint"):
+        embed_config_from_args(embed_args("--masks", "felzenszwalb", "--sam-checkpoint", "s.pth"))
     # no file: the defaults, as before settings files
     cfg = embed_config_from_args(embed_args("--sam-checkpoint", "s.pth"))
     assert cfg.masks == SAMMasksConfig(checkpoint=Path("s.pth")) and cfg.encoder == OpenCLIPEncoderConfig()
