@@ -137,7 +137,7 @@ def add_embed_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--settings", type=Path, default=None,
                         help="a YAML settings file (see configs/, e.g. configs/langsplat_fast_gpu.yaml); the flags "
                              "below change it. For CONFIG.yml it replaces the run's own settings")
-    parser.add_argument("--semantics", default="masks", choices=["masks", "oracle"],
+    parser.add_argument("--semantics", default=None, choices=["masks", "oracle"],
                         help="masks: masks + CLIP (default); oracle: a synthetic scene's ground-truth masks")
     parser.add_argument("--masks", default=None, choices=["sam", "felzenszwalb"],
                         help="mask generator: sam (default; needs --sam-checkpoint) or felzenszwalb (no weights). "
@@ -172,11 +172,12 @@ def embed_config_from_args(args: argparse.Namespace, base=None):
     from lang_splat_vdb.store import StoreConfig
 
     cfg = dataclasses.replace(base) if base is not None else EmbedConfig()
-    cfg.semantics = args.semantics
+    if args.semantics is not None:
+        cfg.semantics = args.semantics
     if args.device is not None:
         cfg.device = args.device
     cfg.progress = not args.quiet
-    if args.semantics == "masks":
+    if cfg.semantics == "masks":
         from lang_splat_vdb.encode import OpenCLIPEncoderConfig, tiny_clip_config
         from lang_splat_vdb.masks import FelzenszwalbMasksConfig, SAMMasksConfig
 

@@ -76,6 +76,9 @@ def test_flags_change_only_what_they_name():
     assert cfg.masks == FelzenszwalbMasksConfig()
     with pytest.raises(ValueError, match="felzenszwalb takes no --sam-checkpoint"):
         embed_config_from_args(embed_args("--masks", "felzenszwalb", "--sam-checkpoint", "s.pth"))
+    oracle = EmbedConfig(semantics="oracle", contributors_k=4)
+    assert embed_config_from_args(embed_args(), oracle).semantics == "oracle"
+    assert embed_config_from_args(embed_args("--semantics", "masks", "--tiny"), oracle).semantics == "masks"
     # no file: the defaults, as before settings files
     cfg = embed_config_from_args(embed_args("--sam-checkpoint", "s.pth"))
     assert cfg.masks == SAMMasksConfig(checkpoint=Path("s.pth")) and cfg.encoder == OpenCLIPEncoderConfig()
