@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from bench_query import cpu_name
 
+from lang_splat_vdb.store import bf16_instructions
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -44,9 +46,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     block = torch.randn(args.rows, args.dim).to(torch.bfloat16)
-    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
     out = {"cpu": cpu_name(), "torch": torch.__version__, "rows": args.rows, "dim": args.dim,
-           "cpu_bf16_instructions": sorted({f for f in ("avx512_bf16", "amx_bf16") if f in flags.split()}),
+           "cpu_bf16_instructions": list(bf16_instructions()),
            "capability": torch.backends.cpu.get_cpu_capability(), "runs": []}
     for m in (int(v) for v in args.queries.split(",")):
         Q = torch.randn(m, args.dim).to(torch.bfloat16)

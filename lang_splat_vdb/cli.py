@@ -224,17 +224,17 @@ def main_embed(args: argparse.Namespace) -> int:
     if (args.config is None) == (args.ply is None):
         raise ValueError("give either a nerfstudio CONFIG.yml or --ply scene.ply --data DATASET (not both)")
     t0 = time.perf_counter()
+    if args.ply is not None and (args.data is None or args.out is None):
+        raise ValueError("--ply needs --data DATASET (its images and poses) and --out RUN (the run folder to write)")
+    settings = load_embed_config(args.settings) if args.settings is not None else None
     if args.ply is not None:
-        if args.data is None or args.out is None:
-            raise ValueError("--ply needs --data DATASET (its images and poses) and --out RUN (the run folder to write)")
-        base = load_embed_config(args.settings) if args.settings is not None else None
-        run = embed_ply(args.ply, args.data, args.out, embed_config_from_args(args, base), ply_frame=args.ply_frame,
+        run = embed_ply(args.ply, args.data, args.out, embed_config_from_args(args, settings), ply_frame=args.ply_frame,
                         dataparser_transforms=args.dataparser_transforms)
     else:
         from lang_splat_vdb.reconstruct import read_config
         from lang_splat_vdb.scene import embed_config_of_run
 
-        base = load_embed_config(args.settings) if args.settings is not None else embed_config_of_run(read_config(args.config)[0])
+        base = settings if settings is not None else embed_config_of_run(read_config(args.config)[0])
         run = embed_nerfstudio(args.config, args.out, embed_config_from_args(args, base), data=args.data, step=args.step)
     info = read_run_info(run)
     n = info["scene"].get("n_gaussians")

@@ -120,7 +120,7 @@ def _value(tp, value: Any, where: str):
         raise SettingsError(f"{where}={value!r}: give " + " or ".join(errors)
                             + (" or null" if type(None) in args else ""))
     if origin is Literal:
-        if value in args and not (isinstance(value, bool) and True in args):
+        if any(type(value) is type(a) and value == a for a in args):  # true is not 1, nor 1 true
             return value
         raise SettingsError(f"{where}={value!r}: give one of {', '.join(repr(a) for a in args)}")
     if origin is tuple:

@@ -58,6 +58,7 @@ the viewer, CLI and HTTP service share one open store, or open it read-only
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -846,7 +847,16 @@ def _gather_buffer(rows: int, dim: int):
         free.put(buf)
 
 
-_BF16_INSTRUCTIONS = None
+@functools.cache
+def bf16_instructions() -> tuple[str, ...]:
+    """The bfloat16 dot-product instruction sets that /proc/cpuinfo lists for this CPU
+    (avx512_bf16, amx_bf16); () where it lists none or cannot be read. `_bf16_scores` picks
+    its layout by it."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:
+        return ()
+    return tuple(sorted(flags & {"avx512_bf16", "amx_bf16"}))
 
 
 def _bf16_scores(rows, Qb) -> np.ndarray:
@@ -860,16 +870,9 @@ def _bf16_scores(rows, Qb) -> np.ndarray:
       63 ms, rows 38, matrix-vector products 29; 4 queries 30 / 13 / 14), so the queries go
       on the left, and one query takes a matrix-vector product.
     """
-    global _BF16_INSTRUCTIONS
     import torch
 
-    if _BF16_INSTRUCTIONS is None:
-        try:
-            flags = set(Path("/proc/cpuinfo").read_text().split())
-        except OSError:
-            flags = set()
-        _BF16_INSTRUCTIONS = bool(flags & {"avx512_bf16", "amx_bf16"})
-    if _BF16_INSTRUCTIONS:
+    if bf16_instructions():
         out = rows @ Qb.T.contiguous()
     elif Qb.shape[0] == 1:
         out = torch.mv(rows, Qb[0])[:, None]

@@ -253,7 +253,7 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, b
     from lang_splat_vdb import store as store_module
     from lang_splat_vdb.store import IvfIndex
 
-    monkeypatch.setattr(store_module, "_BF16_INSTRUCTIONS", bf16_instructions)
+    monkeypatch.setattr(store_module, "bf16_instructions", lambda: ("avx512_bf16",) if bf16_instructions else ())
 
     kind, store, emb, X, concept = ivf_world
     Q = np.stack([concept["mug"], concept["chair"], concept["table"]])
