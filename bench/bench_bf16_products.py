@@ -1,10 +1,13 @@
-"""The IVF search's bfloat16 products in their possible layouts, on this CPU, one thread.
+"""The IVF search's products of bfloat16 rows with queries, each way it can compute them,
+on this CPU, one thread.
 
-`IvfIndex._scan` scores a block of bfloat16 residual rows against M queries, and `_search`
-scores the centroids. Which layout is fast depends on the CPU (bfloat16 instructions or
-not), so this measures them side by side in one process: a matrix-vector product per query,
-the queries as the columns of the right side (block @ Q^T) and as the rows of the left side
-(Q @ block^T, what the store uses for M > 1). Medians of --repeats calls.
+`IvfIndex._scan` scores a block of bfloat16 residual rows against M queries. Which way is
+fast depends on the CPU (bfloat16 instructions or not), so this measures them side by side
+in one process, interleaved: in bfloat16, a matrix-vector product per query, the queries as
+the columns of the right side (block @ Q^T, what the store uses with bfloat16 instructions)
+and as the rows of the left side (Q @ block^T); and the rows widened to float32 a block at a
+time and multiplied in float32 (`store._widened_products`, what it uses without). Medians
+of --repeats rounds.
 
     .venv/bin/python bench/bench_bf16_products.py      # -> bench/results/bf16_products.json
 """
@@ -20,19 +23,22 @@ import numpy as np
 import torch
 from bench_query import cpu_name
 
-from lang_splat_vdb.store import bf16_instructions
+from lang_splat_vdb.store import _widened_products, bf16_instructions
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def median_ms(f, repeats: int) -> float:
-    f()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+def median_ms(ways: dict, repeats: int) -> dict[str, float]:
+    """Median milliseconds of each way, the ways called in turn within each round."""
+    times = {k: [] for k in ways}
+    for f in ways.values():
         f()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+    for _ in range(repeats):
+        for k, f in ways.items():
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+    return {k: 1e3 * float(np.median(v)) for k, v in times.items()}
 
 
 def main(argv=None) -> dict:
@@ -50,18 +56,23 @@ def main(argv=None) -> dict:
            "cpu_bf16_instructions": list(bf16_instructions()),
            "capability": torch.backends.cpu.get_cpu_capability(), "runs": []}
     for m in (int(v) for v in args.queries.split(",")):
-        Q = torch.randn(m, args.dim).to(torch.bfloat16)
+        Qf = torch.randn(m, args.dim)
+        Q = Qf.to(torch.bfloat16)
         Qt = Q.T.contiguous()
-        row = {
-            "queries": m,
-            "mv_each_ms": median_ms(lambda Q=Q: [torch.mv(block, q) for q in Q], args.repeats),
-            "queries_as_columns_ms": median_ms(lambda Qt=Qt: block @ Qt, args.repeats),
-            "queries_as_rows_ms": median_ms(lambda Q=Q: Q @ block.T, args.repeats),
-        }
+        Qn = Qf.numpy()
+        ms = median_ms({"mv_each_ms": lambda Q=Q: [torch.mv(block, q) for q in Q],
+                        "queries_as_columns_ms": lambda Qt=Qt: block @ Qt,
+                        "queries_as_rows_ms": lambda Q=Q: Q @ block.T,
+                        "widened_float32_ms": lambda Qn=Qn: _widened_products(block, Qn)}, args.repeats)
+        row = {"queries": m, **ms}
         row["columns_over_rows"] = row["queries_as_columns_ms"] / row["queries_as_rows_ms"]
+        row["best_bf16_over_widened"] = min(row["mv_each_ms"], row["queries_as_columns_ms"],
+                                            row["queries_as_rows_ms"]) / row["widened_float32_ms"]
         out["runs"].append(row)
-        print(f"{m} queries: mv each {row['mv_each_ms']:.2f} ms, as columns {row['queries_as_columns_ms']:.2f}, "
-              f"as rows {row['queries_as_rows_ms']:.2f} (columns / rows {row['columns_over_rows']:.2f})", flush=True)
+        print(f"{m} queries: bfloat16 mv each {row['mv_each_ms']:.2f} ms, as columns {row['queries_as_columns_ms']:.2f}, "
+              f"as rows {row['queries_as_rows_ms']:.2f}; widened to float32 {row['widened_float32_ms']:.2f} "
+              f"(columns / rows {row['columns_over_rows']:.2f}, best bfloat16 / widened "
+              f"{row['best_bf16_over_widened']:.2f})", flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     print(f"-> {args.out} ({out['cpu']}, bfloat16 instructions: {out['cpu_bf16_instructions'] or 'none'})")

@@ -173,7 +173,9 @@ class _Search:
 
 class CoalescedSearch:
     """A store whose concurrent `search` calls are answered together, in one call of the
-    underlying store (`store`), same arguments per query, same answers.
+    underlying store (`store`), same arguments per query, same answers: the same Gaussians;
+    their scores the same to a bfloat16 product's error (~1e-4), since an IVF store may
+    score several queries in another way than one (`store._bf16_products`).
 
     No window, no timer: the first caller searches at once; callers that arrive while a
     search runs queue up, and when it ends the first of them searches for the whole queue

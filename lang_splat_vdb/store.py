@@ -823,9 +823,9 @@ _GATHER_BUFFERS: dict = {}
 
 
 @contextmanager
-def _gather_buffer(rows: int, dim: int):
-    """A [rows, dim] bfloat16 block to gather residual rows into, lent for the block and
-    then kept for the next caller (one per concurrent caller).
+def _gather_buffer(rows: int, dim: int, dtype=None):
+    """A [rows, dim] block (bfloat16 unless told) to gather or widen residual rows into,
+    lent for the block and then kept for the next caller (one per concurrent caller).
 
     A new tensor of tens of MB is new memory each time (glibc maps blocks above 32 MB
     afresh, smaller ones depending on its heap's state), and a page fault here costs
@@ -836,11 +836,12 @@ def _gather_buffer(rows: int, dim: int):
 
     import torch
 
-    free = _GATHER_BUFFERS.setdefault((rows, dim), queue.SimpleQueue())
+    dtype = torch.bfloat16 if dtype is None else dtype
+    free = _GATHER_BUFFERS.setdefault((rows, dim, dtype), queue.SimpleQueue())
     try:
         buf = free.get_nowait()
     except queue.Empty:
-        buf = torch.empty(rows, dim, dtype=torch.bfloat16)
+        buf = torch.empty(rows, dim, dtype=dtype)
     try:
         yield buf
     finally:
@@ -850,8 +851,8 @@ def _gather_buffer(rows: int, dim: int):
 @functools.cache
 def bf16_instructions() -> tuple[str, ...]:
     """The bfloat16 dot-product instruction sets that /proc/cpuinfo lists for this CPU
-    (avx512_bf16, amx_bf16); () where it lists none or cannot be read. `_bf16_scores` picks
-    its layout by it."""
+    (avx512_bf16, amx_bf16); () where it lists none or cannot be read. `_bf16_products` picks
+    its way by it."""
     try:
         flags = set(Path("/proc/cpuinfo").read_text().split())
     except OSError:
@@ -859,26 +860,50 @@ def bf16_instructions() -> tuple[str, ...]:
     return tuple(sorted(flags & {"avx512_bf16", "amx_bf16"}))
 
 
-def _bf16_scores(rows, Qb) -> np.ndarray:
-    """rows [R, D] bfloat16 . queries Qb [M, D] bfloat16 -> [R, M] float32 (float32 sums,
-    bfloat16 outputs), in the layout this CPU computes fastest, one thread, 16k rows of
-    512-d (`bench/bench_bf16_products.py`):
-    - with bfloat16 instructions (avx512_bf16 / amx_bf16; an H200 host's Xeon): the queries
-      as the right side's columns, 0.99 ms for 8 queries against 1.33 as the left side's
-      rows and 7.8 as one matrix-vector product each;
-    - without (this 2-core AMD EPYC): the columns' kernel costs twice the rest (8 queries
-      63 ms, rows 38, matrix-vector products 29; 4 queries 30 / 13 / 14), so the queries go
-      on the left, and one query takes a matrix-vector product.
+def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
+    """rows [R, D] bfloat16 (a tensor) . queries Q [M, D] float32 -> ([R, M] float32, whether
+    they are bfloat16 products), in the way this CPU computes fastest, one thread
+    (`bench/bench_bf16_products.py`, 16k rows of 512-d):
+    - with bfloat16 instructions (avx512_bf16 / amx_bf16; an H200 host's Xeon): bfloat16
+      products, the queries as the right side's columns: 0.99 ms for 8 queries, against
+      1.33 as the left side's rows. Float32 sums and bfloat16 outputs of the query rounded
+      to bfloat16: error bound `_residual_score_err`.
+    - without (this 2-core AMD EPYC, where torch's bfloat16 kernels convert every element
+      on the way), one query: a bfloat16 matrix-vector product (3.7 ms; widened 4.8);
+    - without, several queries: the rows widened to float32 `_WIDEN_ROWS` at a time into a
+      recycled block that stays in the cache, and multiplied in float32 with the float32
+      queries: 4 queries 7.6 ms, 8 queries 12.2, against 14.5 and 30.5 the best way in
+      bfloat16. Widening is exact (a bfloat16 is a float32's upper half), so the scores
+      are `IvfIndex._exact`'s, bar the order of the float32 sums.
     """
     import torch
 
     if bf16_instructions():
-        out = rows @ Qb.T.contiguous()
-    elif Qb.shape[0] == 1:
-        out = torch.mv(rows, Qb[0])[:, None]
-    else:
-        out = (Qb @ rows.T).T
-    return out.float().numpy()
+        Qb = torch.from_numpy(Q).to(torch.bfloat16)
+        return (rows @ Qb.T.contiguous()).float().numpy(), True
+    if len(Q) == 1:
+        return torch.mv(rows, torch.from_numpy(Q[0]).to(torch.bfloat16))[:, None].float().numpy(), True
+    return _widened_products(rows, Q), False
+
+
+def _widened_products(rows, Q: np.ndarray) -> np.ndarray:
+    """rows [R, D] bfloat16 (a tensor) . Q [M, D] float32 -> [R, M] float32, the rows widened
+    to float32 `_WIDEN_ROWS` at a time (see `_bf16_products`)."""
+    import torch
+
+    R, d = rows.shape
+    Qt = torch.from_numpy(np.ascontiguousarray(Q, np.float32))
+    out = torch.empty(R, len(Q))
+    step = _WIDEN_ROWS
+    with _gather_buffer(step, d, torch.float32) as buf:
+        for a in range(0, R, step):
+            b = buf[: min(step, R - a)]
+            b.copy_(rows[a:a + len(b)])
+            torch.mm(b, Qt.T, out=out[a:a + len(b)])
+    return out.numpy()
+
+
+_WIDEN_ROWS = 1024  # rows widened to float32 at a time (2 MiB at 512-d)
 
 
 def _unit_rows(a: np.ndarray) -> np.ndarray:
@@ -889,9 +914,10 @@ def _unit_rows(a: np.ndarray) -> np.ndarray:
 class IvfIndex:
     """A loaded IVF index (see build_ivf). Searches are read-only and thread-safe.
 
-    Score of a row: q . mean (float32) + q . residual (bfloat16 inputs, float32 sums,
-    bfloat16 output: error <= 2^-8 (|q . residual| + |residual|), ~1e-4 at 512-d; rows within that of the
-    cut-off are rescored with float32 outputs). A row is scored only if its bound
+    Score of a row: q . mean (float32) + q . residual (bfloat16 residual; a bfloat16 product
+    with float32 sums and a bfloat16 output: error <= 2^-8 (|q . residual| + |residual|),
+    ~1e-4 at 512-d, and rows within that of the cut-off are rescored with float32 outputs;
+    or, where `_bf16_products` widens the rows, a float32 product). A row is scored only if its bound
     q . mean + margin * |residual| reaches the floor (threshold, or the k-th best so far);
     margin < 1 makes this a statistical bound, not Cauchy-Schwarz: residuals of unrelated
     Gaussians are nearly orthogonal to a text query. The bench measures what it costs.
@@ -1010,21 +1036,25 @@ class IvfIndex:
             return self._search(Q, thresholds, limits, filt, margin)
 
     def _search(self, Q, thresholds, limits, filt, margin):
-        import torch
-
-        # Cluster bounds from bfloat16 centroids (output error < 2e-3, hence the slack);
-        # exact float32 mean scores only for the clusters that pass.
+        # Cluster bounds from bfloat16 centroids (output error < 2e-3, hence the slack),
+        # exact float32 mean scores only for the clusters that pass; without bfloat16
+        # instructions, float32 products of every centroid are cheaper and serve as both.
         m = Q.shape[0]
-        cs_b = _bf16_scores(self.centroids_b, torch.from_numpy(Q).to(torch.bfloat16))  # [K, M]
+        if bf16_instructions():
+            cs_b, means = _bf16_products(self.centroids_b, Q)[0], None  # [K, M]
+        else:
+            cs_b = means = self.centroids @ Q.T
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
         # Threshold queries whose candidates cover much of the index are scored by one scan
         # of every row for all of them: one pass over memory (with bfloat16 instructions,
         # one product for all of them too; without, the products still cost per query).
-        found = {j: self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True)
+        found = {j: self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True,
+                                means=None if means is None else means[:, j])
                  for j in range(m) if limits[j] is None}
         wide = [j for j, f in found.items() if f is None]
         if wide:
-            found.update(zip(wide, self._scan(Q[wide], [float(thresholds[j]) for j in wide], filt)))
+            found.update(zip(wide, self._scan(Q[wide], [float(thresholds[j]) for j in wide], filt,
+                                              means=None if means is None else means[:, wide])))
         out = []
         for j in range(Q.shape[0]):
             q = Q[j]
@@ -1034,7 +1064,8 @@ class IvfIndex:
                 rows, sc, err = found[j]
                 cut = float(thr)
             else:
-                rows, sc, err = self._top(q, ub, cs_b[:, j], -np.inf if thr is None else float(thr), int(lim), margin, filt)
+                rows, sc, err = self._top(q, ub, cs_b[:, j], -np.inf if thr is None else float(thr), int(lim), margin, filt,
+                                          None if means is None else means[:, j])
                 cut = float(np.partition(sc, len(sc) - lim)[len(sc) - lim]) if len(sc) > lim else -np.inf
             # Scores within their bfloat16 error of the cut-off are recomputed with a float32
             # query and outputs, so that membership does not hinge on a rounding error.
@@ -1056,7 +1087,7 @@ class IvfIndex:
         r = self.residuals.index_select(0, torch.from_numpy(np.ascontiguousarray(rows, np.int64))).float()
         return (r @ torch.from_numpy(q)).numpy() + self.centroids[self.row_cluster[rows]] @ q
 
-    def _top(self, q, ub, cs_b, floor, k, margin, filt):
+    def _top(self, q, ub, cs_b, floor, k, margin, filt, means=None):
         """Top-k above floor, in two passes: score whole clusters until 2k rows are in hand
         (their k-th score is a lower bound of the true k-th), then run a threshold search
         at that score."""
@@ -1064,7 +1095,7 @@ class IvfIndex:
         # give a provisional k-th score close to the true one.
         order = np.argsort(-cs_b, kind="stable")
         take = order[: int(np.searchsorted(np.cumsum(self.sizes[order]), 2 * k)) + 1]
-        rows, sc, err = self._above(q, ub, floor, margin, filt, clusters=take)
+        rows, sc, err = self._above(q, ub, floor, margin, filt, clusters=take, means=means)
         # k-th of the scores' lower bounds: a score that rounded up must not lift the floor
         # above rows that tie with it (identical embeddings have no residual to lean on).
         sc_ok = (sc - err)[sc >= floor]
@@ -1074,14 +1105,14 @@ class IvfIndex:
             t1 = floor
         if t1 == -np.inf:
             t1 = float(np.min(ub)) - 1.0  # every bound passes: scan everything
-        rows2, sc2, err2 = self._above(q, ub, t1, margin, filt)
+        rows2, sc2, err2 = self._above(q, ub, t1, margin, filt, means=means)
         # Rows the first pass scored stay, also where the (statistical) bound of the second
         # skips them: rows of one object in a mixed cluster lean towards its query.
         extra = ~np.isin(rows, rows2) & (sc >= t1 - err)
         return (np.concatenate([rows2, rows[extra]]), np.concatenate([sc2, sc[extra]]),
                 np.concatenate([err2, err[extra]]))
 
-    def _above(self, q, ub, t: float, margin: float, filt, clusters=None, defer_scan: bool = False):
+    def _above(self, q, ub, t: float, margin: float, filt, clusters=None, defer_scan: bool = False, means=None):
         """Rows whose bound reaches t (or every row of `clusters`), scored; returns
         (rows, scores, error bounds) of those with score >= t less its error bound.
 
@@ -1094,13 +1125,14 @@ class IvfIndex:
         index, gathering them costs more than reading every row in order: the answer then
         comes from `_scan` (every row scored, so nothing the bound would skip is missed), or
         is None with defer_scan (the caller scans several queries at once).
+        means: q's exact mean score of every cluster, where the caller has them.
         """
         import torch
 
         cl = np.flatnonzero(ub >= t) if clusters is None else np.sort(clusters)
         if len(cl) == 0:
             return np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32)
-        cs = self.centroids[cl] @ q  # exact mean scores of the candidate clusters
+        cs = self.centroids[cl] @ q if means is None else means[cl]  # exact mean scores of the candidate clusters
         # a row needs |residual| >= need
         if clusters is not None:
             need = np.full(len(cl), -np.inf, np.float32)
@@ -1136,7 +1168,7 @@ class IvfIndex:
         run_e = np.concatenate([e[brk], e[-1:]])
         lens = run_e - run_s
         if clusters is None and int(lens.sum()) > self.full_scan_fraction * self.n:
-            return None if defer_scan else self._scan(q[None], [t], filt)[0]
+            return None if defer_scan else self._scan(q[None], [t], filt, None if means is None else means[:, None])[0]
         rows = np.repeat(run_s - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
         q_b = torch.from_numpy(q).to(torch.bfloat16)
 
@@ -1170,27 +1202,25 @@ class IvfIndex:
             rows_out, scores_out, res_out = (np.concatenate([p[i] for p in parts]) for i in range(3))
         return rows_out.astype(np.int64), scores_out.astype(np.float32), res_out
 
-    def _scan(self, Q: np.ndarray, thresholds, filt):
-        """Every row scored for each query, in disk order, `scan_rows` rows per matrix
-        product (`_bf16_scores`; on the worker threads in contiguous slices).
+    def _scan(self, Q: np.ndarray, thresholds, filt, means=None):
+        """Every row scored for each query, in disk order, `scan_rows` rows per product
+        (`_bf16_products`; on the worker threads in contiguous slices).
         Q [M, D] unit float32, thresholds [M]. Returns per query (rows, scores, error
         bounds) of the rows with score >= t less its error bound, as `_above`."""
-        import torch
-
         m = Q.shape[0]
         t = np.asarray(thresholds, np.float32)
-        cs = (self.centroids @ Q.T).astype(np.float32)  # [K, M] exact mean scores
-        Qb = torch.from_numpy(np.ascontiguousarray(Q, np.float32)).to(torch.bfloat16)  # [M, D]
+        cs = (self.centroids @ Q.T if means is None else means).astype(np.float32)  # [K, M] exact mean scores
+        Q = np.ascontiguousarray(Q, np.float32)
         filtered = filt is not None and not filt.is_empty()
 
         def part(a: int, b: int):
             got = [[] for _ in range(m)]
             for s in range(a, b, self.scan_rows):
                 e = min(s + self.scan_rows, b)
-                block = self.residuals[s:e]
-                rs = _bf16_scores(block, Qb)
+                rs, rounded = _bf16_products(self.residuals[s:e], Q)
                 sc = rs + cs[self.row_cluster[s:e]]
-                err = _residual_score_err(rs, self.norms[s:e, None])
+                # float32 products of the widened rows are as exact as `_exact`'s
+                err = _residual_score_err(rs, self.norms[s:e, None]) if rounded else np.zeros_like(rs)
                 ok = sc >= t - err
                 if filtered:
                     ok &= self._rows_mask(np.arange(s, e), filt)[:, None]

@@ -248,8 +248,9 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, b
     """A threshold search whose IVF candidates are most of the store reads every row in
     order instead: with the calibrated (statistical) margin too, it finds every Gaussian
     above the threshold. Scanning and gathering agree wherever both are exact, and several
-    queries scanned together get the answers each gets alone. In both product layouts
-    (the one for CPUs with bfloat16 instructions and the one for CPUs without)."""
+    queries scanned together get the answers each gets alone. On CPUs with bfloat16
+    instructions and without (where several queries take float32 products of the widened
+    rows, whose scores are the exact cosines to float32 rounding)."""
     from lang_splat_vdb import store as store_module
     from lang_splat_vdb.store import IvfIndex
 
@@ -264,7 +265,7 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, b
         want = np.flatnonzero(S[:, j] >= t)
         border = set(np.flatnonzero(np.abs(S[:, j] - t) < 1e-5).tolist())
         assert set(hits.ids.tolist()) ^ set(want.tolist()) <= border
-        # search's scores keep the bfloat16 output rounding (2^-9 of q . residual) away from the threshold
+        # bfloat16 products keep their output rounding (2^-9 of q . residual) away from the threshold
         np.testing.assert_allclose(hits.scores, S[hits.ids, j], atol=2e-3)
         assert np.all(np.diff(hits.scores) <= 0)
     together = store.search(Q, threshold=wide)
@@ -272,6 +273,8 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, b
         alone = store.search(Q[j], threshold=t)[0]
         # the same Gaussians (the order of near-ties may differ: one product vs three)
         np.testing.assert_array_equal(np.sort(together[j].ids), np.sort(alone.ids))
+        if not bf16_instructions:  # several queries: float32 products of the widened rows
+            np.testing.assert_allclose(together[j].scores, S[together[j].ids, j], atol=1e-5)
     # Forced to scan (and forced never to): narrow queries too, with filters.
     from lang_splat_vdb.store import StoreFilter
 

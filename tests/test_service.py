@@ -259,11 +259,28 @@ def test_concurrent_requests_share_store_searches_and_get_their_own_answers(run)
 
 def test_clustering_in_worker_processes_gives_each_concurrent_request_its_own_objects(run):
     """As `lsvdb serve` runs it (shared searches, clustering in worker processes), eight
-    requests at once get exactly the objects that each gets alone from the plain path."""
+    requests at once get the objects that each gets alone from the plain path: the same
+    Gaussians, boxes and sizes; the scores to within a bfloat16 product's error (a lone query
+    is scored in bfloat16, several at once in float32 on CPUs without bfloat16
+    instructions, `store._bf16_products`)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    def objects(body):  # everything but the query id in the download URL
-        return [{k: v for k, v in o.items() if k != "ply_url"} for o in body["objects"]]
+    def same(x, y, n: int, key=""):
+        """Structure, text and integers exactly; floats to 1e-4 (they are score-weighted), the
+        scores to 2e-3 (total_score: n members' worth)."""
+        if isinstance(x, dict):
+            assert x.keys() == y.keys(), key
+            for k in x.keys() - {"ply_url"}:
+                same(x[k], y[k], n, k)
+        elif isinstance(x, list):
+            assert len(x) == len(y), key
+            for u, v in zip(x, y):
+                same(u, v, n, key)
+        elif isinstance(x, float):
+            tol = 2e-3 * n if key == "total_score" else 2e-3 if key.endswith("_score") else 1e-4
+            assert abs(x - y) <= tol, (key, x, y)
+        else:
+            assert x == y, (key, x, y)
 
     bodies = [{"text": t, "threshold": thr, "members": True} for t in ("cat", "moon", "cells", "astronaut")
               for thr in (0.5, 0.7)]
@@ -275,7 +292,9 @@ def test_clustering_in_worker_processes_gives_each_concurrent_request_its_own_ob
                 got = [f.result().json() for f in [pool.submit(c.post, "/query", json=b) for b in bodies]]
     assert any(a["objects"] for a in alone)
     for a, g in zip(alone, got):
-        assert g["n_matches"] == a["n_matches"] and objects(g) == objects(a)
+        assert g["n_matches"] == a["n_matches"] and len(g["objects"]) == len(a["objects"])
+        for og, oa in zip(g["objects"], a["objects"]):
+            same(og, oa, oa["n_gaussians"])
 
 
 def test_localize_processes_cluster_like_localize_itself_alone_and_at_once():

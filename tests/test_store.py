@@ -567,6 +567,26 @@ def test_one_dominant_object_still_gives_exact_answers(tmp_path):
             assert np.isin(exact(X, q, threshold=t)[0], hits.ids).mean() >= 0.98
 
 
+@pytest.mark.parametrize("m", [1, 3])
+def test_widened_products_are_float32_products_of_the_bfloat16_rows(m):
+    """The IVF's products on CPUs without bfloat16 instructions widen the rows to float32
+    a block at a time (a recycled block, also for a last block that is shorter): the
+    products are those of the rows' exact float32 values, to float32 rounding, and a
+    second call on the same buffer gives the same."""
+    import torch
+
+    from lang_splat_vdb.store import _WIDEN_ROWS, _widened_products
+
+    rng = np.random.default_rng(0)
+    rows = torch.from_numpy(rng.standard_normal((2 * _WIDEN_ROWS + 37, DIM)).astype(np.float32)).to(torch.bfloat16)
+    Q = rng.standard_normal((m, DIM)).astype(np.float32)
+    want = rows.double().numpy() @ Q.astype(np.float64).T
+    got = _widened_products(rows, Q)
+    assert got.shape == (len(rows), m) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max())
+    np.testing.assert_array_equal(_widened_products(rows, Q), got)
+
+
 def test_ivf_index_is_rebuilt_from_qdrant_when_missing_or_damaged(tmp_path, data):
     import shutil
 
