@@ -2,6 +2,8 @@
 
     .venv/bin/python bench/bench_localize.py                 # 1k, 10k, 100k matches
     .venv/bin/python bench/bench_localize.py --sizes 1000 10000 --repeats 11
+    git show HEAD~1:lang_splat_vdb/localize.py > /tmp/localize_before.py
+    .venv/bin/python bench/bench_localize.py --baseline /tmp/localize_before.py --out /tmp/loc.json
 
 The data stand in for the matches of one query in a room: six objects of different shapes,
 sizes and densities (surfaces of a mug, a book, a chair-sized box, a ball and a table top,
@@ -22,6 +24,9 @@ Sections of bench/results/localize.json:
   spacing, for several f: where the default RADIUS_FACTOR comes from.
 - trim: the relative error of a box's extent, clean and with 2% and 5% floaters, for several
   trims, on a box surface and an ellipsoid surface: where the default trim comes from.
+- baseline (with --baseline FILE, another version of localize.py): that version's whole
+  `localize` timed in turn with this one's at each size (the same calls alternated, so both
+  see the same machine), their ratio, and whether both give the same objects.
 Plus bench/results/localize.png (four panels).
 
 BLAS, OpenMP and numexpr are held to one thread (set below, before numpy loads): the machine
@@ -137,6 +142,36 @@ def timed(fn, repeats):
             "cpu_median_ms": 1e3 * float(np.median(cpu)), "repeats": repeats}
 
 
+def load_baseline(path: Path):
+    """Another version's localize.py, imported under its own name beside this one's."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("lang_splat_vdb._localize_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while they are built
+    spec.loader.exec_module(module)
+    return module
+
+
+def against_baseline(base, xyz, scores, ids, opacity, repeats) -> dict:
+    """This `localize` and the baseline's, alternated call by call: median wall and CPU ms
+    of each, the baseline / this ratio, and whether the objects are the same."""
+    runs = {"this": (L.localize, [], []), "baseline": (base.localize, [], [])}
+    for _ in range(repeats):
+        for fn, wall, cpu in runs.values():
+            c, t = time.thread_time(), time.perf_counter()
+            fn(xyz, scores, ids, opacity)
+            wall.append(time.perf_counter() - t)
+            cpu.append(time.thread_time() - c)
+    out = {k: {"median_ms": 1e3 * float(np.median(w)), "cpu_median_ms": 1e3 * float(np.median(c))}
+           for k, (_, w, c) in runs.items()}
+    out["baseline_over_this"] = out["baseline"]["median_ms"] / out["this"]["median_ms"]
+    mine = [o.to_dict() for o in L.localize(xyz, scores, ids, opacity)]
+    theirs = [o.to_dict() for o in base.localize(xyz, scores, ids, opacity)]
+    out["same_objects"] = mine == theirs
+    return out
+
+
 def spacing_per_object(xyz, labels):
     from scipy.spatial import cKDTree
 
@@ -148,7 +183,7 @@ def spacing_per_object(xyz, labels):
     return out
 
 
-def bench_size(n, repeats, hdbscan_max_s, min_points):
+def bench_size(n, repeats, hdbscan_max_s, min_points, baseline=None):
     xyz, truth, scores, opacity = make_scene(n)
     ids = np.arange(n)
     radius = L.neighbourhood_radius(xyz)
@@ -172,6 +207,8 @@ def bench_size(n, repeats, hdbscan_max_s, min_points):
     else:
         t["hdbscan"] = {"skipped": f"one run estimated at {est:.0f} s > --hdbscan-max-s {hdbscan_max_s}"}
     row["timing"] = t
+    if baseline is not None:
+        row["baseline"] = against_baseline(baseline, xyz, scores, ids, opacity, repeats)
 
     grid = labels_of(L.localize(xyz, scores, ids, opacity, min_points=min_points), n)
     dbs = L.localize(xyz, scores, ids, opacity, method="dbscan", radius=radius, min_points=min_points)
@@ -318,7 +355,10 @@ def main():
     ap.add_argument("--min-points", type=int, default=10)
     ap.add_argument("--hdbscan-max-s", type=float, default=60.0)
     ap.add_argument("--out", type=Path, default=RESULTS / "localize.json")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another version's localize.py, timed in turn with this one")
     args = ap.parse_args()
+    baseline = load_baseline(args.baseline) if args.baseline else None
 
     result = {
         "command": ".venv/bin/python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
@@ -337,8 +377,12 @@ def main():
         "sizes": [],
     }
     for n in args.sizes:
-        row = bench_size(n, args.repeats, args.hdbscan_max_s, args.min_points)
+        row = bench_size(n, args.repeats, args.hdbscan_max_s, args.min_points, baseline)
         result["sizes"].append(row)
+        if baseline is not None:
+            c = row["baseline"]
+            print(f"n={n:>7,}  localize {c['this']['median_ms']:.2f} ms, baseline {c['baseline']['median_ms']:.2f} "
+                  f"(baseline / this {c['baseline_over_this']:.2f}), same objects: {c['same_objects']}", flush=True)
         t = row["timing"]
         print(f"n={n:>7,}  radius {row['radius_m']:.4f} m  grid {t['grid_components']['median_ms']:.2f} ms  "
               f"radius {t['radius']['median_ms']:.2f} ms  localize {t['localize_grid']['median_ms']:.2f} ms "

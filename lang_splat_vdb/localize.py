@@ -303,11 +303,12 @@ def grid_components(xyz, radius: float) -> np.ndarray:
     xyz = np.asarray(xyz, dtype=np.float64)
     if len(xyz) == 0:
         return np.zeros(0, dtype=np.int64)
-    cell = np.floor((xyz - xyz.min(axis=0)) / radius).astype(np.int64)
+    lo, hi = _column_range(xyz, 0.0)
+    cell = np.floor((xyz - lo) / radius).astype(np.int64)
     # One empty layer on each side, so that the key of a neighbour never wraps onto the next
     # row of the grid: key +- offset is then either that neighbour or an empty cell.
     cell += 1
-    dims = cell.max(axis=0) + 2
+    dims = np.floor((hi - lo) / radius).astype(np.int64) + 3
     if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
         raise ValueError(
             f"radius {radius:g} is too small for points spanning "
@@ -355,13 +356,10 @@ def _describe(xyz, scores, weights, ids, trim) -> LocalizedObject:
     for c in range(2):
         if axes[np.argmax(np.abs(axes[:, c])), c] < 0:
             axes[:, c] = -axes[:, c]
-    axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
+    (ax, ay, az), (bx, by, bz) = axes[:, 0], axes[:, 1]
+    axes[:, 2] = (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)  # np.cross, without its 0.1 ms
     # Frame coordinates and box coordinates side by side: one quantile pass for both boxes.
-    both = np.concatenate([xyz, centred @ axes], axis=1)
-    if trim > 0:
-        lo, hi = np.quantile(both, (trim, 1.0 - trim), axis=0)
-    else:
-        lo, hi = both.min(axis=0), both.max(axis=0)
+    lo, hi = _column_range(np.concatenate([xyz, centred @ axes], axis=1), trim)
     aabb_min, aabb_max = lo[:3], hi[:3]
     lo, hi = lo[3:], hi[3:]
 
@@ -381,6 +379,30 @@ def _describe(xyz, scores, weights, ids, trim) -> LocalizedObject:
     )
 
 
+def _column_range(a: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """The [trim, 1 - trim] quantiles of each column of a [n, c] float array, n >= 1: the
+    values of `np.quantile(a, (trim, 1 - trim), axis=0)` (its linear method, bit for bit),
+    and the column minima and maxima for trim 0.
+
+    With the columns copied into rows first: numpy reduces and partitions a [n, 6] array
+    along its first axis 5-20x slower than its rows (on the 2-core machine, a 10k-point
+    object's quantiles took 0.6 ms this way against numpy's 2.2)."""
+    cols = np.ascontiguousarray(a.T)
+    if trim <= 0:
+        return cols.min(axis=1), cols.max(axis=1)
+    n = cols.shape[1]
+    at = (n - 1) * np.array([trim, 1.0 - trim])  # numpy's "virtual indexes"
+    below = np.floor(at).astype(np.intp)
+    above = np.minimum(below + 1, n - 1)
+    cols.partition(np.unique(np.concatenate([below, above])), axis=1)
+    x0, x1 = cols[:, below], cols[:, above]  # [c, 2]
+    t = at - below
+    d = x1 - x0
+    # numpy's _lerp: from the nearer end, so that t = 1 gives x1 exactly
+    q = np.where(t >= 0.5, x1 - d * (1.0 - t), x0 + d * t)
+    return q[:, 0], q[:, 1]
+
+
 def _groups(labels: np.ndarray, min_points: int) -> list[np.ndarray]:
     """Indices of the points of each label >= 0 (-1 is noise) that has at least min_points
     points, in input order within a group."""
@@ -391,7 +413,8 @@ def _groups(labels: np.ndarray, min_points: int) -> list[np.ndarray]:
     kept = np.flatnonzero(counts[1:] >= min_points)
     if len(kept) == 0:
         return []
-    order = np.argsort(labels, kind="stable")
+    # A stable sort of 16-bit integers is a radix sort: 0.2 ms for 10k labels, against 0.6.
+    order = np.argsort(labels.astype(np.int16) if len(counts) <= 2**15 else labels, kind="stable")
     starts = np.cumsum(counts)[:-1]  # start of label l in `order` is starts[l]
     return [order[starts[l] : starts[l] + counts[l + 1]] for l in kept]
 

@@ -152,6 +152,41 @@ def test_trimmed_boxes_ignore_a_few_floaters():
     assert raw.aabb_max[2] == pytest.approx(0.65)
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 101, 2000])
+def test_box_quantiles_are_numpys_bit_for_bit(n):
+    """The boxes' per-column quantiles (computed on the columns as rows, for speed) are the
+    values np.quantile gives, to the last bit, ties and one-point objects included; trim 0
+    gives the columns' minima and maxima."""
+    from lang_splat_vdb.localize import _column_range
+
+    rng = np.random.default_rng(n)
+    a = rng.standard_normal((n, 6))
+    a[: n // 3, 2] = 0.5  # ties
+    for trim in (0.0025, 0.01, 0.05, 0.3, 0.5):
+        lo, hi = _column_range(a, trim)
+        want_lo, want_hi = np.quantile(a, (trim, 1.0 - trim), axis=0)
+        np.testing.assert_array_equal(lo, want_lo)
+        np.testing.assert_array_equal(hi, want_hi)
+    lo, hi = _column_range(a, 0.0)
+    np.testing.assert_array_equal(lo, a.min(axis=0))
+    np.testing.assert_array_equal(hi, a.max(axis=0))
+
+
+@pytest.mark.parametrize("n_labels", [5, 40_000])
+def test_groups_hold_each_labels_points_in_input_order(n_labels):
+    """Few labels take a 16-bit radix sort, more than 32k the 64-bit one: either way, one
+    group per label with at least min_points points, in label order, each in input order."""
+    from lang_splat_vdb.localize import _groups
+
+    labels = np.random.default_rng(0).integers(-1, n_labels, 3 * n_labels)
+    got = _groups(labels, min_points=3)
+    sizes = np.bincount(labels[labels >= 0], minlength=n_labels)
+    kept = np.flatnonzero(sizes >= 3)
+    assert len(got) == len(kept) > 0
+    for label in (0, len(kept) // 2, len(kept) - 1):
+        np.testing.assert_array_equal(got[label], np.flatnonzero(labels == kept[label]))
+
+
 def test_centroid_is_weighted_by_score_and_opacity():
     rng = np.random.default_rng(8)
     xyz = np.concatenate([blob(rng, 200, (0, 0, 0), 0.01), blob(rng, 200, (0.05, 0, 0), 0.01)])
