@@ -866,8 +866,8 @@ def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
     (`bench/bench_bf16_products.py`, 16k rows of 512-d):
     - with bfloat16 instructions (avx512_bf16 / amx_bf16; an H200 host's Xeon): bfloat16
       products, the queries as the right side's columns: 0.99 ms for 8 queries, against
-      1.33 as the left side's rows. Float32 sums and bfloat16 outputs of the query rounded
-      to bfloat16: error bound `_residual_score_err`.
+      1.33 as the left side's rows. The queries are rounded to bfloat16, the sums are
+      float32 and the outputs bfloat16: error bound `_residual_score_err`.
     - without (this 2-core AMD EPYC, where torch's bfloat16 kernels convert every element
       on the way), one query: a bfloat16 matrix-vector product (3.7 ms; widened 4.8);
     - without, several queries: the rows widened to float32 `_WIDEN_ROWS` at a time into a
@@ -1046,8 +1046,8 @@ class IvfIndex:
             cs_b = means = self.centroids @ Q.T
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
         # Threshold queries whose candidates cover much of the index are scored by one scan
-        # of every row for all of them: one pass over memory (with bfloat16 instructions,
-        # one product for all of them too; without, the products still cost per query).
+        # of every row for all of them: one pass over memory, and one product per block for
+        # all of them (`_bf16_products`).
         found = {j: self._above(Q[j], ub_all[:, j], float(thresholds[j]), margin, filt, defer_scan=True,
                                 means=None if means is None else means[:, j])
                  for j in range(m) if limits[j] is None}
