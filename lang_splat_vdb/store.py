@@ -998,14 +998,14 @@ class IvfIndex:
         rows_sorted = rows[by_row]
         clusters, inverse = np.unique(self.row_cluster[rows_sorted], return_inverse=True)
         mean_scores = self.centroids[clusters] @ Q.T  # [C, M]
-        Qt = np.ascontiguousarray(Q.T, np.float32)
-        bits = self.residuals.view(torch.int16).numpy().view(np.uint16)
+        Q = np.ascontiguousarray(Q, np.float32)
         step = 4096
 
         def block(a: int) -> None:
-            # bfloat16 -> float32 is the bits shifted up 16: exact, and ~3x faster here than
-            # torch's conversion (measured on 10-50% of 100k rows, 5 queries)
-            res = (bits[rows_sorted[a:a + step]].astype(np.uint32) << 16).view(np.float32) @ Qt
+            # gathered into a recycled block, then widened to float32 as the scan does
+            r = torch.from_numpy(np.ascontiguousarray(rows_sorted[a:a + step], np.int64))
+            with _gather_buffer(step, self.residuals.shape[1]) as buf:
+                res = _widened_products(torch.index_select(self.residuals, 0, r, out=buf[:len(r)]), Q)
             out[by_row[a:a + step]] = res + mean_scores[inverse[a:a + step]]
 
         starts = range(0, len(rows), step)
