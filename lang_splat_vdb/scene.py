@@ -365,8 +365,9 @@ class Scene:
         return store_ids if self.embedded_ids is None else self.embedded_ids[store_ids]
 
     def warm_up(self) -> None:
-        """Pay the one-time costs before the first real query: SciPy's imports (~0.3 s) and
-        the store's index loading."""
+        """Pay the one-time costs before the first real query: SciPy's imports (~0.3 s), the
+        store's index loading, and the first time on a machine, the build of the store's
+        scan kernel (~2 s, `lang_splat_vdb.scan_kernel`)."""
         rng = np.random.default_rng(0)
         localize(rng.normal(size=(64, 3)), np.ones(64), np.arange(64))
         dim = int(self.info["provenance"]["encoder_dim"])

@@ -75,6 +75,8 @@ from typing import Literal, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from lang_splat_vdb import scan_kernel
+
 FORMAT = "lang-splat-vdb-store/1"
 PAYLOAD_FIELDS = ("xyz", "rgb", "weight_sum", "n_obs", "level")
 PAYLOAD_LAYOUT = 2  # Qdrant payload keys x, y, z, rgb (0xRRGGBB), weight_sum, n_obs, level (1: xyz and rgb as lists)
@@ -853,11 +855,7 @@ def bf16_instructions() -> tuple[str, ...]:
     """The bfloat16 dot-product instruction sets that /proc/cpuinfo lists for this CPU
     (avx512_bf16, amx_bf16); () where it lists none or cannot be read. `_bf16_products` picks
     its way by it."""
-    try:
-        flags = set(Path("/proc/cpuinfo").read_text().split())
-    except OSError:
-        return ()
-    return tuple(sorted(flags & {"avx512_bf16", "amx_bf16"}))
+    return tuple(sorted(scan_kernel.cpu_flags() & {"avx512_bf16", "amx_bf16"}))
 
 
 def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -869,36 +867,47 @@ def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
       1.33 as the left side's rows. The queries are rounded to bfloat16, the sums are
       float32 and the outputs bfloat16: error bound `_residual_score_err`.
     - without (this 2-core AMD EPYC, where torch's bfloat16 kernels convert every element
-      on the way), one query: a bfloat16 matrix-vector product (3.7 ms; widened 4.8);
-    - without, several queries: the rows widened to float32 `_WIDEN_ROWS` at a time into a
-      recycled block that stays in the cache, and multiplied in float32 with the float32
-      queries: 4 queries 7.6 ms, 8 queries 12.2, against 14.5 and 30.5 the best way in
-      bfloat16. Widening is exact (a bfloat16 is a float32's upper half), so the scores
-      are `IvfIndex._exact`'s, bar the order of the float32 sums.
+      on the way): float32 products of the widened rows, `_widened_products`. Widening is
+      exact (a bfloat16 is a float32's upper half), so the scores are `IvfIndex._exact`'s,
+      bar the order of the float32 sums. Only where the scan kernel cannot be built does one
+      query keep torch's bfloat16 matrix-vector product (3.7 ms; torch's widening 4.8).
     """
     import torch
 
     if bf16_instructions():
         Qb = torch.from_numpy(Q).to(torch.bfloat16)
         return (rows @ Qb.T.contiguous()).float().numpy(), True
-    if len(Q) == 1:
+    if len(Q) == 1 and not scan_kernel.available():
         return torch.mv(rows, torch.from_numpy(Q[0]).to(torch.bfloat16))[:, None].float().numpy(), True
     return _widened_products(rows, Q), False
 
 
-def _widened_products(rows, Q: np.ndarray) -> np.ndarray:
-    """rows [R, D] bfloat16 (a tensor) . Q [M, D] float32 -> [R, M] float32, the rows widened
-    to float32 `_WIDEN_ROWS` at a time (see `_bf16_products`)."""
+def _widened_products(rows, Q: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+    """rows [R, D] bfloat16 (a tensor) . Q [M, D] float32 -> [R, M] float32 (or only the rows
+    idx, in that order), the rows widened exactly to float32 and the sums float32.
+
+    `scan_kernel` where it builds: widened in registers, indexed rows read in place, memory
+    read once for all queries (per 16k rows of 512-d on the 2-core machine, 1 query 2.3 ms,
+    8 queries 4.8). Else torch: the rows (gathered first, with idx) widened `_WIDEN_ROWS` at
+    a time into a recycled block that stays in the cache, and multiplied in float32
+    (1 query 4.8 ms, 8 queries 12.2)."""
     import torch
 
-    R, d = rows.shape
+    got = scan_kernel.products(rows, Q, idx)
+    if got is not None:
+        return got
+    R, d = (rows.shape[0] if idx is None else len(idx)), rows.shape[1]
     Qt = torch.from_numpy(np.ascontiguousarray(Q, np.float32))
     out = torch.empty(R, len(Q))
     step = _WIDEN_ROWS
-    with _gather_buffer(step, d, torch.float32) as buf:
+    with _gather_buffer(step, d, torch.float32) as buf, _gather_buffer(step, d) as gathered:
         for a in range(0, R, step):
             b = buf[: min(step, R - a)]
-            b.copy_(rows[a:a + len(b)])
+            if idx is None:
+                b.copy_(rows[a:a + len(b)])
+            else:
+                r = torch.from_numpy(np.ascontiguousarray(idx[a:a + len(b)], np.int64))
+                b.copy_(torch.index_select(rows, 0, r, out=gathered[:len(b)]))
             torch.mm(b, Qt.T, out=out[a:a + len(b)])
     return out.numpy()
 
@@ -985,11 +994,9 @@ class IvfIndex:
         """Cosine of each given point to each query: [len(ids), M] float32; Q [M, D] unit.
 
         q . mean (float32) + q . residual (bfloat16 residual, float32 sums and output), as
-        search scores them after its border rescoring. Rows are gathered in disk order, in
+        search scores them after its border rescoring. Rows are read in disk order, in
         blocks, on the worker threads when there are many.
         """
-        import torch
-
         rows = self.rows_of_ids(ids)
         out = np.empty((len(rows), Q.shape[0]), np.float32)
         if len(rows) == 0:
@@ -1002,10 +1009,7 @@ class IvfIndex:
         step = 4096
 
         def block(a: int) -> None:
-            # gathered into a recycled block, then widened to float32 as the scan does
-            r = torch.from_numpy(np.ascontiguousarray(rows_sorted[a:a + step], np.int64))
-            with _gather_buffer(step, self.residuals.shape[1]) as buf:
-                res = _widened_products(torch.index_select(self.residuals, 0, r, out=buf[:len(r)]), Q)
+            res = _widened_products(self.residuals, Q, rows_sorted[a:a + step])
             out[by_row[a:a + step]] = res + mean_scores[inverse[a:a + step]]
 
         starts = range(0, len(rows), step)
@@ -1043,7 +1047,7 @@ class IvfIndex:
         if bf16_instructions():
             cs_b, means = _bf16_products(self.centroids_b, Q)[0], None  # [K, M]
         else:
-            cs_b = means = self.centroids @ Q.T
+            cs_b = means = self._mean_scores(Q)
         ub_all = cs_b + margin * self.radius[:, None] + 4e-3
         # Threshold queries whose candidates cover much of the index are scored by one scan
         # of every row for all of them: one pass over memory, and one product per block for
@@ -1069,7 +1073,8 @@ class IvfIndex:
                 cut = float(np.partition(sc, len(sc) - lim)[len(sc) - lim]) if len(sc) > lim else -np.inf
             # Scores within their bfloat16 error of the cut-off are recomputed with a float32
             # query and outputs, so that membership does not hinge on a rounding error.
-            border = np.flatnonzero(np.abs(sc - cut) <= err)
+            # (float32 products have no error bound: err 0, nothing to recompute)
+            border = np.flatnonzero((err > 0) & (np.abs(sc - cut) <= err))
             if len(border):
                 sc[border] = self._exact(rows[border], q)
             keep = np.flatnonzero(sc >= (-np.inf if thr is None else float(thr)))
@@ -1080,12 +1085,16 @@ class IvfIndex:
             out.append((rows[order], sc[order]))
         return out
 
+    def _mean_scores(self, Q: np.ndarray) -> np.ndarray:
+        """[K, M] float32 cosines of every cluster mean to each query, one matrix-vector
+        product per query: a query's scores are then the same bits whichever queries it is
+        searched with (BLAS sums a matrix product of 1 and of 3 queries in other orders, and
+        among the ties of identical embeddings, a top-k then picked other Gaussians)."""
+        return np.stack([self.centroids @ q for q in np.asarray(Q, np.float32)], axis=1)
+
     def _exact(self, rows: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Scores of rows with float32 sums and outputs (residual inputs still bfloat16)."""
-        import torch
-
-        r = self.residuals.index_select(0, torch.from_numpy(np.ascontiguousarray(rows, np.int64))).float()
-        return (r @ torch.from_numpy(q)).numpy() + self.centroids[self.row_cluster[rows]] @ q
+        return _widened_products(self.residuals, q[None], rows)[:, 0] + self.centroids[self.row_cluster[rows]] @ q
 
     def _top(self, q, ub, cs_b, floor, k, margin, filt, means=None):
         """Top-k above floor, in two passes: score whole clusters until 2k rows are in hand
@@ -1116,10 +1125,11 @@ class IvfIndex:
         """Rows whose bound reaches t (or every row of `clusters`), scored; returns
         (rows, scores, error bounds) of those with score >= t less its error bound.
 
-        The residual score q . r is a bfloat16 product: the query rounded to bfloat16
-        (relative error <= 2^-8 a component, so <= 2^-8 |r| in all: Cauchy-Schwarz) and the
-        output rounded (<= 2^-8 |q . r|); float32 sums. `_search` rescores the rows within
-        that bound of its cut-off with `_exact`.
+        The residual score q . r is a bfloat16 product on CPUs with bfloat16 instructions (or
+        without the scan kernel): the query rounded to bfloat16 (relative error <= 2^-8 a
+        component, so <= 2^-8 |r| in all: Cauchy-Schwarz) and the output rounded (<= 2^-8
+        |q . r|); float32 sums. `_search` rescores the rows within that bound of its cut-off
+        with `_exact`. Elsewhere it is `_widened_products`'s float32 product (error bound 0).
 
         When the rows to score (threshold search) are more than `full_scan_fraction` of the
         index, gathering them costs more than reading every row in order: the answer then
@@ -1160,9 +1170,9 @@ class IvfIndex:
         in_run = np.zeros(len(self.sizes), bool)
         in_run[cl] = True
         # Prefixes close together on disk merge into one run (the rows between are scored
-        # and dropped: cheaper than another call); the runs' rows are then gathered
-        # `gather_rows` at a time into a recycled block and scored with a matvec each (on
-        # the worker threads when there are many).
+        # and dropped: cheaper than another call); the runs' rows are then scored in place
+        # by the scan kernel, or gathered `gather_rows` at a time into a recycled block and
+        # scored with a matvec each (on the worker threads when there are many).
         brk = np.flatnonzero(s[1:] - e[:-1] > self.merge_gap)
         run_s = np.concatenate([s[:1], s[brk + 1]])
         run_e = np.concatenate([e[brk], e[-1:]])
@@ -1171,10 +1181,11 @@ class IvfIndex:
             return None if defer_scan else self._scan(q[None], [t], filt, None if means is None else means[:, None])[0]
         rows = np.repeat(run_s - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
         q_b = torch.from_numpy(q).to(torch.bfloat16)
+        widened = not bf16_instructions() and scan_kernel.available()
 
-        def score(r):
-            if len(r) == 0:
-                return r, np.empty(0, np.float32), np.empty(0, np.float32)
+        def residual_scores(r) -> np.ndarray:
+            if widened:  # float32 products, the rows read in place (`_widened_products`)
+                return _widened_products(self.residuals, q[None], r)[:, 0]
             rs_b = torch.empty(len(r), dtype=torch.bfloat16)
             with _gather_buffer(self.gather_rows, self.residuals.shape[1]) as buf:
                 for a in range(0, len(r), self.gather_rows):
@@ -1184,10 +1195,15 @@ class IvfIndex:
                     else:
                         block = torch.index_select(self.residuals, 0, torch.from_numpy(c), out=buf[:len(c)])
                     torch.mv(block, q_b, out=rs_b[a:a + len(c)])
+            return rs_b.float().numpy()
+
+        def score(r):
+            if len(r) == 0:
+                return r, np.empty(0, np.float32), np.empty(0, np.float32)
+            rs = residual_scores(r)
             rc = self.row_cluster[r]
-            rs = rs_b.float().numpy()
             sc = rs + row_cs[rc]
-            err = _residual_score_err(rs, self.norms[r])
+            err = np.zeros_like(rs) if widened else _residual_score_err(rs, self.norms[r])
             keep = (sc >= t - err) & in_run[rc]  # gap rows (not of a candidate cluster) never count
             if filt is not None and not filt.is_empty():
                 keep &= self._rows_mask(r, filt)
@@ -1209,7 +1225,7 @@ class IvfIndex:
         bounds) of the rows with score >= t less its error bound, as `_above`."""
         m = Q.shape[0]
         t = np.asarray(thresholds, np.float32)
-        cs = (self.centroids @ Q.T if means is None else means).astype(np.float32)  # [K, M] exact mean scores
+        cs = (self._mean_scores(Q) if means is None else means).astype(np.float32)  # [K, M] exact mean scores
         Q = np.ascontiguousarray(Q, np.float32)
         filtered = filt is not None and not filt.is_empty()
 

@@ -243,18 +243,25 @@ def test_relevancy_on_the_ivf_store_equals_brute_force_over_every_gaussian(ivf_w
     np.testing.assert_allclose(res.scores, rel_f32[res.ids], atol=0.02)
 
 
-@pytest.mark.parametrize("bf16_instructions", [False, True])
-def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, bf16_instructions):
+@pytest.mark.parametrize("products", ["scan kernel", "torch widening", "bfloat16 instructions"])
+def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, products):
     """A threshold search whose IVF candidates are most of the store reads every row in
     order instead: with the calibrated (statistical) margin too, it finds every Gaussian
     above the threshold. Scanning and gathering agree wherever both are exact, and several
     queries scanned together get the answers each gets alone. On CPUs with bfloat16
-    instructions and without (where several queries take float32 products of the widened
-    rows, whose scores are the exact cosines to float32 rounding)."""
+    instructions and without (where the scan kernel, or else torch for several queries,
+    takes float32 products of the widened rows, whose scores are the exact cosines to
+    float32 rounding)."""
+    from lang_splat_vdb import scan_kernel
     from lang_splat_vdb import store as store_module
     from lang_splat_vdb.store import IvfIndex
 
+    bf16_instructions = products == "bfloat16 instructions"
     monkeypatch.setattr(store_module, "bf16_instructions", lambda: ("avx512_bf16",) if bf16_instructions else ())
+    if products == "scan kernel" and not scan_kernel.available():
+        pytest.skip("the scan kernel does not build here (no C compiler?)")
+    if products == "torch widening":
+        monkeypatch.setattr(scan_kernel, "_loaded", [(None, 0)])
 
     kind, store, emb, X, concept = ivf_world
     Q = np.stack([concept["mug"], concept["chair"], concept["table"]])
@@ -275,6 +282,8 @@ def test_wide_searches_scan_every_row_and_miss_nothing(ivf_world, monkeypatch, b
         np.testing.assert_array_equal(np.sort(together[j].ids), np.sort(alone.ids))
         if not bf16_instructions:  # several queries: float32 products of the widened rows
             np.testing.assert_allclose(together[j].scores, S[together[j].ids, j], atol=1e-5)
+        if products == "scan kernel":  # one query too, and the kernel sums each pair alike
+            np.testing.assert_array_equal(together[j].scores, alone.scores)
     # Forced to scan (and forced never to): narrow queries too, with filters.
     from lang_splat_vdb.store import StoreFilter
 
@@ -297,9 +306,12 @@ def test_gathered_rows_score_the_same_in_any_block_size_and_in_a_shared_call(ivf
     """The IVF gathers a query's candidate rows a block at a time, and a call with several
     queries scores them one after another in the same recycled blocks: neither changes an answer. Blocks of
     7 rows and one block for everything give the same Gaussians with the same scores, and
-    three queries searched together get what each gets alone."""
+    three queries searched together get what each gets alone. (Torch's way: the scan kernel
+    reads the rows in place and has no blocks.)"""
+    from lang_splat_vdb import scan_kernel
     from lang_splat_vdb.store import IvfIndex
 
+    monkeypatch.setattr(scan_kernel, "_loaded", [(None, 0)])
     kind, store, emb, X, concept = ivf_world
     Q = np.stack([concept["mug"], concept["chair"], concept["table"]])
     S = store_cosines(store, len(X), Q)

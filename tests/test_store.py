@@ -567,24 +567,32 @@ def test_one_dominant_object_still_gives_exact_answers(tmp_path):
             assert np.isin(exact(X, q, threshold=t)[0], hits.ids).mean() >= 0.98
 
 
+@pytest.mark.parametrize("kernel", [True, False], ids=["scan kernel", "torch"])
+@pytest.mark.parametrize("indexed", [False, True], ids=["all rows", "indexed rows"])
 @pytest.mark.parametrize("m", [1, 3])
-def test_widened_products_are_float32_products_of_the_bfloat16_rows(m):
-    """The IVF's products on CPUs without bfloat16 instructions widen the rows to float32
-    a block at a time (a recycled block, also for a last block that is shorter): the
-    products are those of the rows' exact float32 values, to float32 rounding, and a
-    second call on the same buffer gives the same."""
+def test_widened_products_are_float32_products_of_the_bfloat16_rows(m, indexed, kernel, monkeypatch):
+    """The IVF's products on CPUs without bfloat16 instructions are those of the rows' exact
+    float32 values, to float32 rounding, for every row or for given rows in the given order,
+    by the scan kernel or by torch (which widens a block at a time into a recycled block, also
+    for a last block that is shorter); a second call gives the same."""
     import torch
 
+    from lang_splat_vdb import scan_kernel
     from lang_splat_vdb.store import _WIDEN_ROWS, _widened_products
 
+    if kernel and not scan_kernel.available():
+        pytest.skip("the scan kernel does not build here (no C compiler?)")
+    if not kernel:
+        monkeypatch.setattr(scan_kernel, "_loaded", [(None, 0)])
     rng = np.random.default_rng(0)
     rows = torch.from_numpy(rng.standard_normal((2 * _WIDEN_ROWS + 37, DIM)).astype(np.float32)).to(torch.bfloat16)
     Q = rng.standard_normal((m, DIM)).astype(np.float32)
-    want = rows.double().numpy() @ Q.astype(np.float64).T
-    got = _widened_products(rows, Q)
-    assert got.shape == (len(rows), m) and got.dtype == np.float32
+    idx = rng.permutation(len(rows))[: _WIDEN_ROWS + 5] if indexed else None
+    want = rows.double().numpy()[slice(None) if idx is None else idx] @ Q.astype(np.float64).T
+    got = _widened_products(rows, Q, idx)
+    assert got.shape == (len(want), m) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max())
-    np.testing.assert_array_equal(_widened_products(rows, Q), got)
+    np.testing.assert_array_equal(_widened_products(rows, Q, idx), got)
 
 
 def test_ivf_index_is_rebuilt_from_qdrant_when_missing_or_damaged(tmp_path, data):
