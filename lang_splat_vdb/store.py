@@ -870,7 +870,10 @@ def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
       on the way): float32 products of the widened rows, `_widened_products`. Widening is
       exact (a bfloat16 is a float32's upper half), so the scores are `IvfIndex._exact`'s,
       bar the order of the float32 sums. Only where the scan kernel cannot be built does one
-      query keep torch's bfloat16 matrix-vector product (3.7 ms; torch's widening 4.8).
+      query keep torch's bfloat16 matrix-vector product (3.8 ms; torch's widening 5.1).
+    The scan kernel on the Xeons with bfloat16 instructions: 3.6-4.4 ms for 1-8 queries on
+    an H100 host, where torch's best took 3.7-7.1 (`bench/results/bf16_products_h100host_s10.json`),
+    but an H200 host's torch took ~1.0: torch stays there.
     """
     import torch
 
@@ -887,15 +890,19 @@ def _widened_products(rows, Q: np.ndarray, idx: np.ndarray | None = None) -> np.
     idx, in that order), the rows widened exactly to float32 and the sums float32.
 
     `scan_kernel` where it builds: widened in registers, indexed rows read in place, memory
-    read once for all queries (per 16k rows of 512-d on the 2-core machine, 1 query 2.3 ms,
-    8 queries 4.8). Else torch: the rows (gathered first, with idx) widened `_WIDEN_ROWS` at
-    a time into a recycled block that stays in the cache, and multiplied in float32
-    (1 query 4.8 ms, 8 queries 12.2)."""
+    read once for all queries (per 16k rows of 512-d on the 2-core machine, one thread:
+    1 query 2.5 ms, 8 queries 5.0; a query's 4k scattered rows 0.85 ms against 2.2 gathered
+    for torch's bfloat16 mv). Else torch: the rows (gathered first, with idx) widened
+    `_WIDEN_ROWS` at a time into a recycled block that stays in the cache, and multiplied in
+    float32 (1 query 5.1 ms, 8 queries 11.2)."""
+    got = scan_kernel.products(rows, Q, idx)
+    return _torch_widened_products(rows, Q, idx) if got is None else got
+
+
+def _torch_widened_products(rows, Q: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+    """`_widened_products` with torch, where the scan kernel is not available."""
     import torch
 
-    got = scan_kernel.products(rows, Q, idx)
-    if got is not None:
-        return got
     R, d = (rows.shape[0] if idx is None else len(idx)), rows.shape[1]
     Qt = torch.from_numpy(np.ascontiguousarray(Q, np.float32))
     out = torch.empty(R, len(Q))
@@ -1235,14 +1242,14 @@ class IvfIndex:
                 e = min(s + self.scan_rows, b)
                 rs, rounded = _bf16_products(self.residuals[s:e], Q)
                 sc = rs + cs[self.row_cluster[s:e]]
-                # float32 products of the widened rows are as exact as `_exact`'s
-                err = _residual_score_err(rs, self.norms[s:e, None]) if rounded else np.zeros_like(rs)
-                ok = sc >= t - err
+                # float32 products of the widened rows are as exact as `_exact`'s: no bound
+                err = _residual_score_err(rs, self.norms[s:e, None]) if rounded else None
+                ok = sc >= (t if err is None else t - err)
                 if filtered:
                     ok &= self._rows_mask(np.arange(s, e), filt)[:, None]
                 for j in range(m):
                     idx = np.flatnonzero(ok[:, j])
-                    got[j].append((idx + s, sc[idx, j], err[idx, j]))
+                    got[j].append((idx + s, sc[idx, j], np.zeros(len(idx), np.float32) if err is None else err[idx, j]))
             return got
 
         workers = _pool()._max_workers
