@@ -202,7 +202,7 @@ def localize(
     if len(xyz) == 0:
         return []
     if method != "hdbscan" and radius is None:
-        radius = neighbourhood_radius(xyz)
+        radius = neighbourhood_radius(xyz, ids)
 
     if method == "grid":
         labels = grid_components(xyz, radius)
@@ -251,16 +251,22 @@ def init_localize_process(parent: int) -> None:
     threadpool_limits(1)
 
 
-def neighbourhood_radius(xyz) -> float:
+def neighbourhood_radius(xyz, ids=None) -> float:
     """The radius `localize` uses when none is given, in xyz units.
 
-    RADIUS_FACTOR x the median, over (a seeded subset of up to 512 of) the points, of the
-    distance to the (MIN_PTS - 1)-th nearest other point. Points that coincide do not make
-    it zero: if the median is 0 (more than half the points sit on 5 duplicates), the largest
-    such distance is used, and if all points coincide, 1 (every point is in one voxel anyway).
+    RADIUS_FACTOR x the median, over (a subset of up to 512 of) the points, of the distance
+    to the (MIN_PTS - 1)-th nearest other point. With ids, the subset is the points whose ids
+    hash smallest: the same Gaussians in any order, frame or unit give the same subset (a
+    query's matches come sorted by score, and scores that round differently on another CPU
+    or in a shared search reorder them; a subset by position moved the radius by a few per
+    cent and changed which specks passed min_points). Without ids, a seeded subset by
+    position. Points that coincide do not make it zero: if the median is 0 (more than half
+    the points sit on 5 duplicates), the largest such distance is used, and if all points
+    coincide, 1 (every point is in one voxel anyway).
 
     Args:
         xyz: [M, 3] points, M >= 1.
+        ids: optional [M] integer ids of the points (Gaussian ids), distinct.
     """
     from scipy.spatial import cKDTree
 
@@ -269,10 +275,12 @@ def neighbourhood_radius(xyz) -> float:
     if m < 2:
         return 1.0
     k = min(MIN_PTS, m)  # the point itself is its own first neighbour
-    if m > _SPACING_SAMPLE:
+    if m <= _SPACING_SAMPLE:
+        probe = xyz
+    elif ids is None:
         probe = xyz[np.random.default_rng(0).choice(m, _SPACING_SAMPLE, replace=False)]
     else:
-        probe = xyz
+        probe = xyz[np.argpartition(_id_hashes(ids), _SPACING_SAMPLE - 1)[:_SPACING_SAMPLE]]
     # An unbalanced tree builds about twice as fast and queries as fast for this use.
     tree = cKDTree(xyz, balanced_tree=False, compact_nodes=False)
     dist, _ = tree.query(probe, k=k)
@@ -283,6 +291,18 @@ def neighbourhood_radius(xyz) -> float:
     if spacing <= 0.0:
         return 1.0
     return RADIUS_FACTOR * spacing
+
+
+def _id_hashes(ids) -> np.ndarray:
+    """[M] uint64 hashes of integer ids (splitmix64's finaliser): a pseudo-random order that
+    depends on the ids only."""
+    h = np.asarray(ids).astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)  # wraps modulo 2^64, as meant
+    h ^= h >> np.uint64(30)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(27)
+    h *= np.uint64(0x94D049BB133111EB)
+    h ^= h >> np.uint64(31)
+    return h
 
 
 def grid_components(xyz, radius: float) -> np.ndarray:
@@ -318,20 +338,17 @@ def grid_components(xyz, radius: float) -> np.ndarray:
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     voxels, point_voxel = np.unique(key, return_inverse=True)
     n = len(voxels)
-    src, dst = [], []
-    # Half of the 26 offsets (those with a positive key step) cover each touching pair once.
-    for dx in (0, 1):
-        for dy in (-1, 0, 1) if dx else (0, 1):
-            for dz in (-1, 0, 1) if (dx or dy) else (1,):
-                step = (dx * dims[1] + dy) * dims[2] + dz
-                target = voxels + step
-                j = np.searchsorted(voxels, target)
-                np.minimum(j, n - 1, out=j)
-                hit = np.flatnonzero(voxels[j] == target)
-                src.append(hit)
-                dst.append(j[hit])
-    src = np.concatenate(src)
-    dst = np.concatenate(dst)
+    # Half of the 26 offsets (those with a positive key step) cover each touching pair once;
+    # all 13 neighbours of every voxel looked up in one binary search (13 calls took 1.5 ms
+    # at 10k matches on the 2-core machine, one call 0.4).
+    steps = np.array([(dx * dims[1] + dy) * dims[2] + dz
+                      for dx in (0, 1) for dy in ((-1, 0, 1) if dx else (0, 1))
+                      for dz in ((-1, 0, 1) if (dx or dy) else (1,))], dtype=np.int64)
+    target = (voxels[None, :] + steps[:, None]).ravel()
+    j = np.searchsorted(voxels, target)
+    np.minimum(j, n - 1, out=j)
+    hit = np.flatnonzero(voxels[j] == target)
+    src, dst = hit % n, j[hit]
     graph = coo_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(n, n))
     _, voxel_label = connected_components(graph, directed=False)
     return voxel_label[point_voxel].astype(np.int64)

@@ -233,6 +233,25 @@ def test_derived_radius_follows_the_scale_of_the_scene():
     np.testing.assert_allclose(b[0].extent, 100 * a[0].extent, rtol=1e-9)
 
 
+def test_the_same_matches_in_another_order_give_the_same_objects():
+    """Matches arrive sorted by score, and scores that round differently (another CPU, a
+    shared search) reorder them: the derived radius, so the objects, depend on the points
+    only. Many points (above the radius's 512-point subset) in loose blobs with specks near
+    min_points, where a few per cent of radius decide which specks survive."""
+    rng = np.random.default_rng(14)
+    xyz = np.concatenate([blob(rng, 4000, (0, 0, 0), 0.1), blob(rng, 3000, (1, 0, 0), 0.2)]
+                         + [blob(rng, 12, c, 0.03) for c in rng.uniform(-1.5, 2.5, (20, 3))])
+    scores, ids = query(xyz, rng)
+    order = rng.permutation(len(xyz))
+    assert neighbourhood_radius(xyz[order], ids[order]) == neighbourhood_radius(xyz, ids)
+    a = localize(xyz, scores, ids)
+    b = localize(xyz[order], scores[order], ids[order])
+    assert len(a) == len(b) > 2
+    for oa, ob in zip(a, b):
+        assert set(oa.member_ids.tolist()) == set(ob.member_ids.tolist())
+        np.testing.assert_allclose(ob.centroid, oa.centroid, rtol=0, atol=1e-12)
+
+
 def test_boxes_are_computed_in_the_capture_frame_with_capture_units():
     rng = np.random.default_rng(13)
     transform = np.c_[random_rotation(rng), [0.3, -0.2, 0.1]]
