@@ -113,7 +113,8 @@ def _kernel():
                 fn.restype = None
                 lanes = int(lib.lsvdb_bf16_products_simd())
             except (OSError, RuntimeError) as err:
-                log.warning("the store's scan kernel did not build (%s); it scores rows with torch instead", err)
+                log.warning("the store's scan kernel did not build (%s); it scores rows with torch instead "
+                            "(LSVDB_KERNEL_CACHE picks the folder it is built in, LSVDB_SCAN_KERNEL=0 skips it)", err)
                 fn, lanes = None, 0
         _loaded.append((fn, lanes))
         return fn

@@ -98,6 +98,37 @@ def test_the_build_is_cached_and_reused(fresh_build):
     assert [p.stat().st_mtime_ns for p in fresh_build.glob("bf16_products-*.so")] == [built]
 
 
+def test_processes_that_build_at_once_all_load_it(fresh_build):
+    """`lsvdb serve --workers N` starts N processes on an empty cache: each compiles into a
+    temporary file and renames it, so none loads a half-written library."""
+    import os
+    import subprocess
+    import sys
+
+    if scan_kernel._compiler() is None:
+        pytest.skip("no C compiler here")
+    code = "from lang_splat_vdb import scan_kernel; assert scan_kernel.available(), 'not built'"
+    env = dict(os.environ, LSVDB_KERNEL_CACHE=str(fresh_build))
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE) for _ in range(3)]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err.decode()
+    assert len(list(fresh_build.glob("bf16_products-*.so"))) == 1
+    assert not list(fresh_build.glob("*.part"))
+
+
+def test_an_unwritable_cache_folder_falls_back_to_torch_and_says_where(tmp_path, monkeypatch, caplog):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    monkeypatch.setenv("LSVDB_KERNEL_CACHE", str(blocked / "kernels"))
+    monkeypatch.setattr(scan_kernel, "_loaded", [])
+    if scan_kernel._compiler() is None:
+        pytest.skip("no C compiler here")
+    with caplog.at_level(logging.WARNING, logger="lang_splat_vdb.scan_kernel"):
+        assert not scan_kernel.available()
+    assert "LSVDB_KERNEL_CACHE" in caplog.text and str(blocked) in caplog.text
+
+
 def test_the_portable_loops_give_the_same_products(fresh_build, monkeypatch):
     """Without AVX2 and FMA (another CPU, or another architecture), the plain C loops."""
     if scan_kernel._compiler() is None:
