@@ -872,8 +872,9 @@ def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
       bar the order of the float32 sums. Only where the scan kernel cannot be built does one
       query keep torch's bfloat16 matrix-vector product (3.8 ms; torch's widening 5.1).
     The scan kernel on the Xeons with bfloat16 instructions: 3.6-4.4 ms for 1-8 queries on
-    an H100 host, where torch's best took 3.7-7.1 (`bench/results/bf16_products_h100host_s10.json`),
-    but an H200 host's torch took ~1.0: torch stays there.
+    one H100 host, where torch's best took 3.7-7.1 (`bench/results/bf16_products_h100host_s10.json`);
+    on a faster one, 0.70 for one query against torch's 0.95 but 1.18-3.12 for 2-8 queries
+    against 0.83-1.43 (`..._h100host_fast_s10.json`): torch stays there for now.
     """
     import torch
 
