@@ -862,26 +862,29 @@ def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:
     """rows [R, D] bfloat16 (a tensor) . queries Q [M, D] float32 -> ([R, M] float32, whether
     they are bfloat16 products), in the way this CPU computes fastest, one thread
     (`bench/bench_bf16_products.py`, 16k rows of 512-d):
-    - with bfloat16 instructions (avx512_bf16 / amx_bf16; an H200 host's Xeon): bfloat16
-      products, the queries as the right side's columns: 0.99 ms for 8 queries, against
-      1.33 as the left side's rows. The queries are rounded to bfloat16, the sums are
-      float32 and the outputs bfloat16: error bound `_residual_score_err`.
-    - without (this 2-core AMD EPYC, where torch's bfloat16 kernels convert every element
-      on the way): float32 products of the widened rows, `_widened_products`. Widening is
-      exact (a bfloat16 is a float32's upper half), so the scores are `IvfIndex._exact`'s,
-      bar the order of the float32 sums. Only where the scan kernel cannot be built does one
-      query keep torch's bfloat16 matrix-vector product (3.8 ms; torch's widening 5.1).
-    The scan kernel on the Xeons with bfloat16 instructions: 3.6-4.4 ms for 1-8 queries on
-    one H100 host, where torch's best took 3.7-7.1 (`bench/results/bf16_products_h100host_s10.json`);
-    on a faster one, 0.70 for one query against torch's 0.95 but 1.18-3.12 for 2-8 queries
-    against 0.83-1.43 (`..._h100host_fast_s10.json`): torch stays there for now.
+    - with bfloat16 instructions (avx512_bf16 / amx_bf16; the device hosts' Xeons), several
+      queries: bfloat16 products, the queries as the right side's columns: 0.83-1.43 ms for
+      2-8 queries on the faster Xeon, against 1.18-3.12 for the scan kernel
+      (`bench/results/bf16_products_h100host_fast_s10.json`). The queries are rounded to
+      bfloat16, the sums are float32 and the outputs bfloat16: error bound
+      `_residual_score_err`.
+    - everywhere else: float32 products of the widened rows, `_widened_products` (the scan
+      kernel). Widening is exact (a bfloat16 is a float32's upper half), so the scores are
+      `IvfIndex._exact`'s, bar the order of the float32 sums. One query on that Xeon: 0.70 ms
+      against torch's best 0.95; on this 2-core AMD EPYC (no bfloat16 instructions: torch's
+      bfloat16 kernels convert every element on the way) 1 query 2.5 ms against 3.7, 8
+      queries 5.0 against 11.2.
+    - where the scan kernel cannot be built: the columns product with bfloat16 instructions;
+      without, one query takes torch's bfloat16 matrix-vector product (3.8 ms; torch's
+      widening 5.1) and several torch's widening.
     """
     import torch
 
-    if bf16_instructions():
+    kernel = scan_kernel.available()
+    if bf16_instructions() and (len(Q) > 1 or not kernel):
         Qb = torch.from_numpy(Q).to(torch.bfloat16)
         return (rows @ Qb.T.contiguous()).float().numpy(), True
-    if len(Q) == 1 and not scan_kernel.available():
+    if len(Q) == 1 and not kernel:
         return torch.mv(rows, torch.from_numpy(Q[0]).to(torch.bfloat16))[:, None].float().numpy(), True
     return _widened_products(rows, Q), False
 
@@ -1133,11 +1136,11 @@ class IvfIndex:
         """Rows whose bound reaches t (or every row of `clusters`), scored; returns
         (rows, scores, error bounds) of those with score >= t less its error bound.
 
-        The residual score q . r is a bfloat16 product on CPUs with bfloat16 instructions (or
-        without the scan kernel): the query rounded to bfloat16 (relative error <= 2^-8 a
-        component, so <= 2^-8 |r| in all: Cauchy-Schwarz) and the output rounded (<= 2^-8
-        |q . r|); float32 sums. `_search` rescores the rows within that bound of its cut-off
-        with `_exact`. Elsewhere it is `_widened_products`'s float32 product (error bound 0).
+        The residual score q . r is `_widened_products`'s float32 product, the rows read in
+        place by the scan kernel (error bound 0). Where the kernel cannot be built, a bfloat16
+        product: the query rounded to bfloat16 (relative error <= 2^-8 a component, so
+        <= 2^-8 |r| in all: Cauchy-Schwarz) and the output rounded (<= 2^-8 |q . r|); float32
+        sums. `_search` rescores the rows within that bound of its cut-off with `_exact`.
 
         When the rows to score (threshold search) are more than `full_scan_fraction` of the
         index, gathering them costs more than reading every row in order: the answer then
@@ -1189,7 +1192,7 @@ class IvfIndex:
             return None if defer_scan else self._scan(q[None], [t], filt, None if means is None else means[:, None])[0]
         rows = np.repeat(run_s - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
         q_b = torch.from_numpy(q).to(torch.bfloat16)
-        widened = not bf16_instructions() and scan_kernel.available()
+        widened = scan_kernel.available()  # in place: 3.9x faster than gathering on a Xeon, 2.6x here
 
         def residual_scores(r) -> np.ndarray:
             if widened:  # float32 products, the rows read in place (`_widened_products`)
