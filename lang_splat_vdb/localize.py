@@ -258,11 +258,11 @@ def neighbourhood_radius(xyz, ids=None) -> float:
     to the (MIN_PTS - 1)-th nearest other point. With ids, the subset is the points whose ids
     hash smallest: the same Gaussians in any order, frame or unit give the same subset (a
     query's matches come sorted by score, and scores that round differently on another CPU
-    or in a shared search reorder them; a subset by position moved the radius by a few per
-    cent and changed which specks passed min_points). Without ids, a seeded subset by
-    position. Points that coincide do not make it zero: if the median is 0 (more than half
-    the points sit on 5 duplicates), the largest such distance is used, and if all points
-    coincide, 1 (every point is in one voxel anyway).
+    or in a shared search reorder them; a subset by position changes with the order, and the
+    radius with it, within the subset's few per cent, which changed which specks passed
+    min_points). Without ids, a seeded subset by position. Points that coincide do not make
+    it zero: if the median is 0 (more than half the points sit on 5 duplicates), the largest
+    such distance is used, and if all points coincide, 1 (every point is in one voxel anyway).
 
     Args:
         xyz: [M, 3] points, M >= 1.
