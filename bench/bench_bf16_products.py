@@ -10,7 +10,8 @@ float32, by the store's scan kernel (`lang_splat_vdb.scan_kernel`, what it uses 
 by torch a block at a time (`store._torch_widened_products`, where the kernel cannot be
 built). Then a query's scattered candidate rows (every --gather-every-th row): read in
 place by the kernel, against torch gathering them into a block for a matrix-vector product
-each 1,024 rows (`IvfIndex._above` without the kernel). Medians of --repeats rounds.
+each 1,024 rows (`store._gathered_mv`, `IvfIndex._above` without the kernel). Medians of
+--repeats rounds.
 
     .venv/bin/python bench/bench_bf16_products.py      # -> bench/results/bf16_products.json
 """
@@ -27,7 +28,12 @@ import torch
 from bench_query import cpu_name
 
 from lang_splat_vdb import scan_kernel
-from lang_splat_vdb.store import _torch_widened_products, bf16_instructions
+from lang_splat_vdb.store import (
+    IvfIndex,
+    _gathered_mv,
+    _torch_widened_products,
+    bf16_instructions,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -89,16 +95,8 @@ def main(argv=None) -> dict:
               f"{row['best_bf16_over_widened']:.2f}"
               + (f", best torch / kernel {row['best_torch_over_kernel']:.2f})" if kernel else ")"), flush=True)
     rows = np.sort(np.random.default_rng(0).choice(args.rows, args.rows // args.gather_every, replace=False))
-    q = torch.randn(args.dim)
-    q_b, qn = q.to(torch.bfloat16), q[None].numpy()
-
-    def gather_mv():
-        buf = torch.empty(1024, args.dim, dtype=torch.bfloat16)
-        for a in range(0, len(rows), 1024):
-            c = torch.from_numpy(rows[a:a + 1024])
-            torch.mv(torch.index_select(block, 0, c, out=buf[:len(c)]), q_b)
-
-    ms = median_ms({"gather_mv_ms": gather_mv,
+    qn = torch.randn(1, args.dim).numpy()
+    ms = median_ms({"gather_mv_ms": lambda: _gathered_mv(block, qn[0], rows, IvfIndex.gather_rows),
                     **({"scan_kernel_indexed_ms": lambda: scan_kernel.products(block, qn, rows)} if kernel else {})},
                    args.repeats)
     out["gathered"] = {"rows": len(rows), **ms}

@@ -186,13 +186,13 @@ def spacing_per_object(xyz, labels):
 def bench_size(n, repeats, hdbscan_max_s, min_points, baseline=None):
     xyz, truth, scores, opacity = make_scene(n)
     ids = np.arange(n)
-    radius = L.neighbourhood_radius(xyz)
+    radius = L.neighbourhood_radius(xyz, ids)  # the radius localize derives
     row = {"n": n, "radius_m": radius, "spacing_5th_nn_m": spacing_per_object(xyz, truth)}
     # Warm the imports and caches once before timing.
     L.localize(xyz, scores, ids, opacity)
 
     t = {}
-    t["radius"] = timed(lambda: L.neighbourhood_radius(xyz), repeats)
+    t["radius"] = timed(lambda: L.neighbourhood_radius(xyz, ids), repeats)
     t["grid_components"] = timed(lambda: L.grid_components(xyz, radius), repeats)
     t["localize_grid"] = timed(lambda: L.localize(xyz, scores, ids, opacity), repeats)
     db_repeats = max(1, repeats // 4) if n >= 100_000 else repeats
@@ -233,7 +233,7 @@ def radius_sweep(sizes, factors, min_points):
     out = []
     for n in sizes:
         xyz, truth, scores, opacity = make_scene(n)
-        spacing = L.neighbourhood_radius(xyz) / L.RADIUS_FACTOR
+        spacing = L.neighbourhood_radius(xyz, np.arange(n)) / L.RADIUS_FACTOR
         for f in factors:
             objs = L.localize(xyz, scores, np.arange(n), opacity, radius=f * spacing, min_points=min_points)
             out.append(

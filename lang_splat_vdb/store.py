@@ -68,7 +68,7 @@ import sys
 import threading
 import time
 import warnings
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Protocol, Sequence, runtime_checkable
@@ -911,7 +911,8 @@ def _torch_widened_products(rows, Q: np.ndarray, idx: np.ndarray | None = None) 
     Qt = torch.from_numpy(np.ascontiguousarray(Q, np.float32))
     out = torch.empty(R, len(Q))
     step = _WIDEN_ROWS
-    with _gather_buffer(step, d, torch.float32) as buf, _gather_buffer(step, d) as gathered:
+    with _gather_buffer(step, d, torch.float32) as buf, \
+            (nullcontext() if idx is None else _gather_buffer(step, d)) as gathered:
         for a in range(0, R, step):
             b = buf[: min(step, R - a)]
             if idx is None:
@@ -924,6 +925,26 @@ def _torch_widened_products(rows, Q: np.ndarray, idx: np.ndarray | None = None) 
 
 
 _WIDEN_ROWS = 1024  # rows widened to float32 at a time (2 MiB at 512-d)
+
+
+def _gathered_mv(rows, q: np.ndarray, idx: np.ndarray, block: int) -> np.ndarray:
+    """rows[idx] . q [len(idx)] as torch scores a query's scattered rows where the scan kernel
+    cannot be built: `block` rows at a time gathered into a recycled block (a contiguous
+    run read in place), a bfloat16 matrix-vector product each (error bound
+    `_residual_score_err`); float32 copies of the bfloat16 outputs."""
+    import torch
+
+    q_b = torch.from_numpy(q).to(torch.bfloat16)
+    rs_b = torch.empty(len(idx), dtype=torch.bfloat16)
+    with _gather_buffer(block, rows.shape[1]) as buf:
+        for a in range(0, len(idx), block):
+            c = idx[a:a + block]
+            if c[-1] - c[0] + 1 == len(c):  # one contiguous run: no gather
+                part = rows[int(c[0]):int(c[-1]) + 1]
+            else:
+                part = torch.index_select(rows, 0, torch.from_numpy(c), out=buf[:len(c)])
+            torch.mv(part, q_b, out=rs_b[a:a + len(c)])
+    return rs_b.float().numpy()
 
 
 def _unit_rows(a: np.ndarray) -> np.ndarray:
@@ -1148,8 +1169,6 @@ class IvfIndex:
         is None with defer_scan (the caller scans several queries at once).
         means: q's exact mean score of every cluster, where the caller has them.
         """
-        import torch
-
         cl = np.flatnonzero(ub >= t) if clusters is None else np.sort(clusters)
         if len(cl) == 0:
             return np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32)
@@ -1191,22 +1210,12 @@ class IvfIndex:
         if clusters is None and int(lens.sum()) > self.full_scan_fraction * self.n:
             return None if defer_scan else self._scan(q[None], [t], filt, None if means is None else means[:, None])[0]
         rows = np.repeat(run_s - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(int(lens.sum()))
-        q_b = torch.from_numpy(q).to(torch.bfloat16)
         widened = scan_kernel.available()  # in place: 3.9x faster than gathering on a Xeon, 2.6x here
 
         def residual_scores(r) -> np.ndarray:
             if widened:  # float32 products, the rows read in place (`_widened_products`)
                 return _widened_products(self.residuals, q[None], r)[:, 0]
-            rs_b = torch.empty(len(r), dtype=torch.bfloat16)
-            with _gather_buffer(self.gather_rows, self.residuals.shape[1]) as buf:
-                for a in range(0, len(r), self.gather_rows):
-                    c = r[a:a + self.gather_rows]
-                    if c[-1] - c[0] + 1 == len(c):  # one contiguous run: no gather
-                        block = self.residuals[int(c[0]):int(c[-1]) + 1]
-                    else:
-                        block = torch.index_select(self.residuals, 0, torch.from_numpy(c), out=buf[:len(c)])
-                    torch.mv(block, q_b, out=rs_b[a:a + len(c)])
-            return rs_b.float().numpy()
+            return _gathered_mv(self.residuals, q, r, self.gather_rows)
 
         def score(r):
             if len(r) == 0:
