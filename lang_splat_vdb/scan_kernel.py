@@ -6,89 +6,25 @@ each row chunk in registers, reads rows by index without gathering them first, a
 memory once for all queries (the C file says how). `store._bf16_products` uses it on CPUs
 without bfloat16 instructions.
 
-The C file is compiled on first use with the system's C compiler (``$CC``, else cc, gcc or
-clang), with AVX2 and FMA where /proc/cpuinfo lists them, and the library is cached in
-``$LSVDB_KERNEL_CACHE`` (default ``~/.cache/lang_splat_vdb/kernels``) under a name that
-hashes the source, the flags and the compiler, so a changed file or machine never loads a
-stale one. Where it cannot be built (no compiler, a failed build), `products` returns None
-once a warning has said why, and the store keeps torch's way. ``LSVDB_SCAN_KERNEL=0`` turns
-it off.
+It is built and cached by `cbuild` (the system's C compiler, on first use); where it
+cannot be built, `products` returns None once a warning has said why, and the store keeps
+torch's way. ``LSVDB_SCAN_KERNEL=0`` turns it off.
 """
 
 from __future__ import annotations
 
 import ctypes
-import functools
-import hashlib
 import logging
-import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import threading
-from pathlib import Path
 
 import numpy as np
 
+from lang_splat_vdb import cbuild
+
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).parent / "csrc" / "bf16_products.c"
 _lock = threading.Lock()
 _loaded: list = []  # [(function, SIMD lanes)] once built and loaded, [(None, 0)] once that failed
-
-
-@functools.cache
-def cpu_flags() -> frozenset[str]:
-    """The instruction-set flags /proc/cpuinfo lists for this CPU; empty where it cannot
-    be read."""
-    try:
-        return frozenset(Path("/proc/cpuinfo").read_text().split())
-    except OSError:
-        return frozenset()
-
-
-def _compiler() -> str | None:
-    for name in ([os.environ["CC"]] if os.environ.get("CC") else []) + ["cc", "gcc", "clang"]:
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
-
-
-def _flags() -> list[str]:
-    flags = ["-O3", "-std=c11", "-shared", "-fPIC"]
-    if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma"} <= cpu_flags():
-        flags += ["-mavx2", "-mfma"]
-    return flags
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("LSVDB_KERNEL_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "lang_splat_vdb" / "kernels"
-
-
-def _build(cc: str, flags: list[str]) -> Path:
-    """The compiled library, from the cache or compiled now (into a temporary name, then
-    renamed: processes that build at once never load a half-written file)."""
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256("\0".join([SOURCE.read_text(), cc, version, *flags]).encode()).hexdigest()[:16]
-    folder = _cache_dir()
-    lib = folder / f"bf16_products-{key}.so"
-    if lib.is_file():
-        return lib
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".so.part")
-    os.close(fd)
-    try:
-        done = subprocess.run([cc, *flags, "-o", tmp, str(SOURCE)], capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            raise RuntimeError(f"{cc} {' '.join(flags)} failed ({done.returncode}): {done.stderr[-1500:]}")
-        os.replace(tmp, lib)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return lib
 
 
 def _kernel():
@@ -99,23 +35,14 @@ def _kernel():
         if _loaded:
             return _loaded[0][0]
         fn, lanes = None, 0
-        if os.environ.get("LSVDB_SCAN_KERNEL", "1") == "0":
-            log.info("LSVDB_SCAN_KERNEL=0: the store scores rows with torch")
-        elif (cc := _compiler()) is None:
-            log.warning("no C compiler (cc, gcc or clang; or $CC) found: the store scores rows with torch, "
-                        "which is slower on this CPU; install one for the store's scan kernel")
-        else:
-            try:
-                lib = ctypes.CDLL(str(_build(cc, _flags())))
-                fn = lib.lsvdb_bf16_products
-                fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
-                               ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
-                fn.restype = None
-                lanes = int(lib.lsvdb_bf16_products_simd())
-            except (OSError, RuntimeError) as err:
-                log.warning("the store's scan kernel did not build (%s); it scores rows with torch instead "
-                            "(LSVDB_KERNEL_CACHE picks the folder it is built in, LSVDB_SCAN_KERNEL=0 skips it)", err)
-                fn, lanes = None, 0
+        lib = cbuild.load("bf16_products", "LSVDB_SCAN_KERNEL", log, "the store's scan kernel",
+                          "the store scores rows with torch")
+        if lib is not None:
+            fn = lib.lsvdb_bf16_products
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
+                           ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
+            fn.restype = None
+            lanes = int(lib.lsvdb_bf16_products_simd())
         _loaded.append((fn, lanes))
         return fn
 

@@ -75,7 +75,7 @@ from typing import Literal, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from lang_splat_vdb import scan_kernel
+from lang_splat_vdb import cbuild, scan_kernel
 
 FORMAT = "lang-splat-vdb-store/1"
 PAYLOAD_FIELDS = ("xyz", "rgb", "weight_sum", "n_obs", "level")
@@ -855,7 +855,7 @@ def bf16_instructions() -> tuple[str, ...]:
     """The bfloat16 dot-product instruction sets that /proc/cpuinfo lists for this CPU
     (avx512_bf16, amx_bf16); () where it lists none or cannot be read. `_bf16_products` picks
     its way by it."""
-    return tuple(sorted(scan_kernel.cpu_flags() & {"avx512_bf16", "amx_bf16"}))
+    return tuple(sorted(cbuild.cpu_flags() & {"avx512_bf16", "amx_bf16"}))
 
 
 def _bf16_products(rows, Q: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from lang_splat_vdb import scan_kernel
+from lang_splat_vdb import cbuild, scan_kernel
 
 needs_kernel = pytest.mark.skipif(not scan_kernel.available(), reason="the scan kernel does not build here (no C compiler?)")
 
@@ -87,7 +87,7 @@ def test_bad_inputs_are_refused_before_the_c_code_reads_them():
 
 
 def test_the_build_is_cached_and_reused(fresh_build):
-    if scan_kernel._compiler() is None:
+    if cbuild.compiler() is None:
         pytest.skip("no C compiler here")
     assert scan_kernel.available()
     (lib,) = fresh_build.glob("bf16_products-*.so")
@@ -105,7 +105,7 @@ def test_processes_that_build_at_once_all_load_it(fresh_build):
     import subprocess
     import sys
 
-    if scan_kernel._compiler() is None:
+    if cbuild.compiler() is None:
         pytest.skip("no C compiler here")
     code = "from lang_splat_vdb import scan_kernel; assert scan_kernel.available(), 'not built'"
     env = dict(os.environ, LSVDB_KERNEL_CACHE=str(fresh_build))
@@ -122,7 +122,7 @@ def test_an_unwritable_cache_folder_falls_back_to_torch_and_says_where(tmp_path,
     blocked.write_text("not a folder")
     monkeypatch.setenv("LSVDB_KERNEL_CACHE", str(blocked / "kernels"))
     monkeypatch.setattr(scan_kernel, "_loaded", [])
-    if scan_kernel._compiler() is None:
+    if cbuild.compiler() is None:
         pytest.skip("no C compiler here")
     with caplog.at_level(logging.WARNING, logger="lang_splat_vdb.scan_kernel"):
         assert not scan_kernel.available()
@@ -131,9 +131,9 @@ def test_an_unwritable_cache_folder_falls_back_to_torch_and_says_where(tmp_path,
 
 def test_the_portable_loops_give_the_same_products(fresh_build, monkeypatch):
     """Without AVX2 and FMA (another CPU, or another architecture), the plain C loops."""
-    if scan_kernel._compiler() is None:
+    if cbuild.compiler() is None:
         pytest.skip("no C compiler here")
-    monkeypatch.setattr(scan_kernel, "_flags", lambda: ["-O2", "-std=c11", "-shared", "-fPIC"])
+    monkeypatch.setattr(cbuild, "flags", lambda: ["-O2", "-std=c11", "-shared", "-fPIC"])
     assert scan_kernel.simd_lanes() == 1
     rows = bf16_rows(101, 40)
     Q = np.random.default_rng(1).standard_normal((5, 40)).astype(np.float32)
@@ -144,7 +144,7 @@ def test_the_portable_loops_give_the_same_products(fresh_build, monkeypatch):
 def test_without_the_kernel_products_is_none_and_says_why(fresh_build, monkeypatch, caplog, why):
     """The store then keeps torch's way (tests/test_store.py and test_query.py run that way too)."""
     if why == "no compiler":
-        monkeypatch.setattr(scan_kernel, "_compiler", lambda: None)
+        monkeypatch.setattr(cbuild, "compiler", lambda: None)
         expect = "no C compiler"
     elif why == "failed build":
         monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
