@@ -22,9 +22,13 @@ Methods (`method=`):
   that touch (26 neighbours: faces, edges, corners) join one object. Points closer than
   `radius` always land in touching voxels, so the objects are unions of DBSCAN's
   (eps=radius, min_samples=1) clusters, and never join points more than 2 * sqrt(3) * radius
-  apart without occupied voxels in between. Sort + binary search on voxel keys, no Python loop
-  over points. bench/bench_localize.py, 10k matches, one thread, CPU time: derived radius 2.0
-  ms + components 1.5 ms; the whole `localize` with six object descriptions 6.4 ms.
+  apart without occupied voxels in between. The components, and the nearest-neighbour
+  distances behind the derived radius, run in `voxel_kernel` (C: a hashed voxel grid, O(n),
+  built on first use) and else in SciPy (sorted voxel keys and connected_components; a k-d
+  tree), with the same labels and distances. bench/bench_localize.py, 10k matches, one
+  thread, on the 2-core machine: derived radius 2.6 ms + components 0.9 ms with the kernel;
+  the whole `localize` with six object descriptions 8.6 ms, where SciPy's way took 1.4x as long
+  in turn with it.
 - "dbscan": scikit-learn's DBSCAN(eps=radius, min_samples=6). Points it calls noise go.
   80 ms at 10k matches in the same bench, 1.1 s at 100k.
 - "hdbscan": scikit-learn's HDBSCAN(min_cluster_size=min_points); needs no radius and copes
@@ -65,6 +69,8 @@ from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import numpy as np
+
+from lang_splat_vdb import voxel_kernel
 
 # SciPy and scikit-learn are imported inside the functions that use them: importing this
 # module stays cheap for the callers that only need the dataclass.
@@ -268,23 +274,24 @@ def neighbourhood_radius(xyz, ids=None) -> float:
         xyz: [M, 3] points, M >= 1.
         ids: optional [M] integer ids of the points (Gaussian ids), distinct.
     """
-    from scipy.spatial import cKDTree
-
     xyz = np.asarray(xyz, dtype=np.float64)
     m = len(xyz)
     if m < 2:
         return 1.0
     k = min(MIN_PTS, m)  # the point itself is its own first neighbour
     if m <= _SPACING_SAMPLE:
-        probe = xyz
+        probe = np.arange(m)
     elif ids is None:
-        probe = xyz[np.random.default_rng(0).choice(m, _SPACING_SAMPLE, replace=False)]
+        probe = np.random.default_rng(0).choice(m, _SPACING_SAMPLE, replace=False)
     else:
-        probe = xyz[np.argpartition(_id_hashes(ids), _SPACING_SAMPLE - 1)[:_SPACING_SAMPLE]]
-    # An unbalanced tree builds about twice as fast and queries as fast for this use.
-    tree = cKDTree(xyz, balanced_tree=False, compact_nodes=False)
-    dist, _ = tree.query(probe, k=k)
-    kth = dist[:, -1]
+        probe = np.argpartition(_id_hashes(ids), _SPACING_SAMPLE - 1)[:_SPACING_SAMPLE]
+    kth = voxel_kernel.kth_distances(xyz, probe, k)
+    if kth is None:
+        from scipy.spatial import cKDTree
+
+        # An unbalanced tree builds about twice as fast and queries as fast for this use.
+        tree = cKDTree(xyz, balanced_tree=False, compact_nodes=False)
+        kth = tree.query(xyz[probe], k=k)[0][:, -1]
     spacing = float(np.median(kth))
     if spacing <= 0.0:
         spacing = float(kth.max())
@@ -315,9 +322,6 @@ def grid_components(xyz, radius: float) -> np.ndarray:
     Returns:
         [M] int64 component label per point, 0..n_components - 1.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be a positive length in xyz units, got {radius!r}")
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -336,14 +340,20 @@ def grid_components(xyz, radius: float) -> np.ndarray:
             f"{dims.tolist()} cells per axis; give a larger radius (or None to derive it)"
         )
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    voxels, point_voxel = np.unique(key, return_inverse=True)
-    n = len(voxels)
-    # Half of the 26 offsets (those with a positive key step) cover each touching pair once;
-    # all 13 neighbours of every voxel looked up in one binary search (13 calls took 1.5 ms
-    # at 10k matches on the 2-core machine, one call 0.4).
+    # Half of the 26 offsets (those with a positive key step) cover each touching pair once.
     steps = np.array([(dx * dims[1] + dy) * dims[2] + dz
                       for dx in (0, 1) for dy in ((-1, 0, 1) if dx else (0, 1))
                       for dz in ((-1, 0, 1) if (dx or dy) else (1,))], dtype=np.int64)
+    labels = voxel_kernel.components(key, steps)
+    if labels is not None:
+        return labels
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    voxels, point_voxel = np.unique(key, return_inverse=True)
+    n = len(voxels)
+    # All 13 neighbours of every voxel looked up in one binary search (13 calls took 1.5 ms
+    # at 10k matches on the 2-core machine, one call 0.4).
     target = (voxels[None, :] + steps[:, None]).ravel()
     j = np.searchsorted(voxels, target)
     np.minimum(j, n - 1, out=j)
