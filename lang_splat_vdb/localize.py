@@ -327,6 +327,8 @@ def grid_components(xyz, radius: float) -> np.ndarray:
     xyz = np.asarray(xyz, dtype=np.float64)
     if len(xyz) == 0:
         return np.zeros(0, dtype=np.int64)
+    if not np.isfinite(xyz).all():
+        raise ValueError("xyz has NaN or inf coordinates; drop those Gaussians first")
     lo, hi = _column_range(xyz, 0.0)
     cell = np.floor((xyz - lo) / radius).astype(np.int64)
     # One empty layer on each side, so that the key of a neighbour never wraps onto the next

@@ -62,6 +62,8 @@ def kth_distances(xyz: np.ndarray, probe: np.ndarray, k: int) -> np.ndarray | No
     probe = np.ascontiguousarray(probe, np.int64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"xyz must be [M, 3], got {xyz.shape}")
+    if not np.isfinite(xyz).all():
+        raise ValueError("xyz has NaN or inf coordinates; drop those points first")
     if not 1 <= k <= min(len(xyz), MAX_K):
         raise ValueError(f"k must be in [1, {min(len(xyz), MAX_K)}] for {len(xyz)} points, got {k}")
     if len(probe) and (int(probe.min()) < 0 or int(probe.max()) >= len(xyz)):
@@ -83,6 +85,8 @@ def components(keys: np.ndarray, steps: np.ndarray) -> np.ndarray | None:
         return None
     keys = np.ascontiguousarray(keys, np.int64)
     steps = np.ascontiguousarray(steps, np.int64)
+    if (len(keys) and int(keys.min()) < 0) or (len(steps) and int(steps.min()) < 0):
+        raise ValueError("voxel keys and key steps must be >= 0 (localize.grid_components packs them so)")
     labels = np.empty(len(keys), np.int64)
     if lib.lsvdb_grid_components(keys.ctypes.data, len(keys), steps.ctypes.data, len(steps), labels.ctypes.data) < 0:
         raise MemoryError(f"the voxel-grid kernel ran out of memory for {len(keys)} points")

@@ -87,6 +87,14 @@ def test_bad_arguments_are_refused_before_the_c_code_reads_them():
         voxel_kernel.kth_distances(xyz, np.array([0, 10]), 3)
     with pytest.raises(ValueError, match=r"xyz must be \[M, 3\]"):
         voxel_kernel.kth_distances(xyz[:, :2], np.arange(3), 3)
+    bad = xyz.copy()
+    bad[4, 1] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        voxel_kernel.kth_distances(bad, np.arange(3), 3)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        localize.grid_components(bad, 0.1)
+    with pytest.raises(ValueError, match="keys and key steps must be >= 0"):
+        voxel_kernel.components(np.array([3, -1]), np.array([1]))
 
 
 def test_switched_off_it_says_so_and_localize_keeps_scipys_way(tmp_path, monkeypatch, caplog):
