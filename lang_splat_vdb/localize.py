@@ -246,7 +246,8 @@ def init_localize_process(parent: int) -> None:
     """Set-up of a process that clusters for another one (the HTTP service's worker
     processes, `service.LocalizeProcesses`): it dies with `parent` (pid), so a killed service
     leaves no process behind; one BLAS / OpenMP thread, as the service runs its own; SciPy's
-    modules imported before the first request needs them. Imports nothing of torch's."""
+    modules imported and the voxel-grid kernel loaded before the first request needs them.
+    Imports nothing of torch's."""
     import scipy.sparse.csgraph  # noqa: F401
     import scipy.spatial  # noqa: F401
     from threadpoolctl import threadpool_limits
@@ -255,6 +256,7 @@ def init_localize_process(parent: int) -> None:
 
     die_with_parent(parent)
     threadpool_limits(1)
+    voxel_kernel.available()
 
 
 def neighbourhood_radius(xyz, ids=None) -> float:

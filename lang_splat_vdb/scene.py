@@ -366,8 +366,8 @@ class Scene:
 
     def warm_up(self) -> None:
         """Pay the one-time costs before the first real query: SciPy's imports (~0.3 s), the
-        store's index loading, and the first time on a machine, the build of the store's
-        scan kernel (~2 s, `lang_splat_vdb.scan_kernel`)."""
+        store's index loading, and the first time on a machine, the builds of the store's
+        scan kernel and of localize's voxel-grid kernel (~2 s each, `lang_splat_vdb.cbuild`)."""
         rng = np.random.default_rng(0)
         localize(rng.normal(size=(64, 3)), np.ones(64), np.arange(64))
         dim = int(self.info["provenance"]["encoder_dim"])

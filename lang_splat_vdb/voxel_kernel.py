@@ -4,7 +4,7 @@ behind the derived radius and for the connected components of occupied voxels
 
 `localize.neighbourhood_radius` and `localize.grid_components` call it where it builds and
 keep their SciPy way (a k-d tree; sorted keys and scipy's connected_components) elsewhere;
-both ways give the same distances and the same labels (tests/test_localize.py). Built and
+both ways give the same distances and the same labels (tests/test_voxel_kernel.py). Built and
 cached by `cbuild` (the system's C compiler, on first use). ``LSVDB_GRID_KERNEL=0`` turns
 it off.
 """
