@@ -812,12 +812,27 @@ def _torch_threads(n: int):
 _POOL = None
 
 
+def search_threads() -> int:
+    """Threads that score one IVF search's rows (`_pool`): ``$LSVDB_SEARCH_THREADS``, else
+    min(4, cores). Raises ValueError for a setting that is not a positive integer."""
+    setting = os.environ.get("LSVDB_SEARCH_THREADS", "").strip()
+    if not setting:
+        return max(1, min(4, os.cpu_count() or 1))
+    try:
+        n = int(setting)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"LSVDB_SEARCH_THREADS must be a positive number of threads, got {setting!r}")
+    return n
+
+
 def _pool():
     global _POOL
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="ivf-search")
+        _POOL = ThreadPoolExecutor(max_workers=search_threads(), thread_name_prefix="ivf-search")
     return _POOL
 
 

@@ -777,3 +777,18 @@ def test_population_resumes_after_a_kill_without_losing_or_duplicating_points(tm
 def test_hits_is_a_plain_container():
     h = Hits(np.array([3, 1]), np.array([0.5, 0.2], np.float32))
     assert len(h) == 2 and h.payload is None
+
+
+@pytest.mark.parametrize("setting,want", [("", None), ("6", 6), (" 1 ", 1), ("0", ValueError), ("many", ValueError)])
+def test_search_threads_come_from_the_environment(setting, want, monkeypatch):
+    """LSVDB_SEARCH_THREADS sizes the threads of an IVF search (default min(4, cores))."""
+    import os
+
+    from lang_splat_vdb.store import search_threads
+
+    monkeypatch.setenv("LSVDB_SEARCH_THREADS", setting)
+    if want is ValueError:
+        with pytest.raises(ValueError, match=f"LSVDB_SEARCH_THREADS must be a positive number of threads, got {setting!r}"):
+            search_threads()
+    else:
+        assert search_threads() == (want or max(1, min(4, os.cpu_count() or 1)))
