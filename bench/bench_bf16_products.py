@@ -81,10 +81,9 @@ def main(argv=None) -> dict:
                        args.repeats)
         row = {"queries": m, **ms}
         row["columns_over_rows"] = row["queries_as_columns_ms"] / row["queries_as_rows_ms"]
-        best_torch = min(row["mv_each_ms"], row["queries_as_columns_ms"], row["queries_as_rows_ms"],
-                         row["widened_float32_ms"])
-        row["best_bf16_over_widened"] = min(row["mv_each_ms"], row["queries_as_columns_ms"],
-                                            row["queries_as_rows_ms"]) / row["widened_float32_ms"]
+        best_bf16 = min(row["mv_each_ms"], row["queries_as_columns_ms"], row["queries_as_rows_ms"])
+        best_torch = min(best_bf16, row["widened_float32_ms"])
+        row["best_bf16_over_widened"] = best_bf16 / row["widened_float32_ms"]
         if kernel:
             row["best_torch_over_kernel"] = best_torch / row["scan_kernel_ms"]
         out["runs"].append(row)

@@ -376,9 +376,12 @@ int lsvdb_kth_distances(const double *xyz, int64_t n, const int64_t *probe, int6
         int have = 0;
         for (int lev = 0;; lev++) {
             if (lev == built) {
-                /* the last level has cells wider than the points' extent: one cube holds all */
-                double edge = lev == LEVELS - 1 ? 2.0 * ext : h * (double)(1 << (2 * lev));
-                if (level_build(&levels[lev], xyz, n, lo, hi, fmin(edge, 2.0 * ext), key, point_cell) != 0) goto done;
+                /* h >= ext / 4^10, so by level 10 a cell is wider than the points' extent, the
+                 * grid at most 2 cells an axis, and its first 5 x 5 x 5 cube holds every point:
+                 * the search settles there, well inside LEVELS. */
+                if (level_build(&levels[lev], xyz, n, lo, hi, fmin(h * (double)(1 << (2 * lev)), 2.0 * ext), key,
+                                point_cell) != 0)
+                    goto done;
                 built++;
             }
             if (cube_search(&levels[lev], xyz, x, k, 2, best, &have)) break;
